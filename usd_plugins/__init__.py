@@ -1,0 +1,1 @@
+"""Generated USD plugin files (plugInfo.json, generatedSchema.usda); see scripts/generate_schema.py."""
