@@ -15,9 +15,14 @@ _PLUGIN_REGISTERED = False
 
 def plugin_dir() -> str:
     """Folder holding the UberBake plugInfo.json (top-level usd_plugins/ in the repo)."""
-    from importlib.resources import files
+    try:
+        from importlib.resources import files
 
-    return str(files("uberbake.usd_plugins"))
+        return str(files("uberbake.usd_plugins"))
+    except ModuleNotFoundError:  # running from a source tree that is not installed
+        import os
+
+        return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "usd_plugins")
 
 
 def register_plugin() -> None:
