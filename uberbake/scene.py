@@ -61,6 +61,12 @@ class MeshData:
     lightmap_uv : primvar name for lightmap UVs; ``lightmap_uv in uv_sets`` means authored.
     casts_shadows : whether it blocks light.
     dropped_faces : count of zero-area/degenerate faces dropped while reading.
+    corner_fv : (t, 3) int32 face-vertex index (position in the authored
+        faceVertexIndices) of each triangle corner, so per-corner data (lightmap
+        UVs) can be written back as a faceVarying primvar. None if unknown.
+    n_face_vertices : length of the authored faceVertexIndices.
+    asset_path : for a prototype mesh, its prim path inside the referenced asset
+        (where an asset pipeline authors its lightmap UVs), else None.
     """
 
     path: str
@@ -78,6 +84,9 @@ class MeshData:
     lightmap_uv: str = "uberLightmapST"
     casts_shadows: bool = True
     dropped_faces: int = 0
+    corner_fv: np.ndarray | None = None
+    n_face_vertices: int = 0
+    asset_path: str | None = None
 
     @property
     def n_triangles(self) -> int:

@@ -1,0 +1,243 @@
+"""The bake, end to end: read -> unwrap -> rasterise -> trace -> direct -> bounces -> encode -> write.
+
+This module orchestrates; the numerics live in the kernels it calls. Every
+stage reports progress through ``progress(stage, done, total)``. Light transport
+is linear, so the gather rays are traced once into a sparse operator and every
+light source (baked lights, run-time lights' bounced light, emission, sky)
+reuses it (DESIGN.md section 4).
+
+Dome/sky light reaches receivers through the gather rays that escape the scene
+(the estimator is the same as cosine-sampling the dome with shadow rays, and it
+costs no extra rays); the other lights are sampled with shadow rays.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+
+import numpy as np
+
+from uberbake.bake.result import BakeReport, LightmapPages, finite_or_raise
+from uberbake.errors import BakeInputError, OutputError
+from uberbake.settings import BakeSettings, resolve_settings
+
+# Bytes the sparse transport operator costs per gather ray (4 bilinear taps,
+# an int32 column and 5 float32 values each), plus per-texel arrays.
+BYTES_PER_RAY = 4 * (4 + 5 * 4)
+BYTES_PER_TEXEL = 600
+
+
+def _noop(*_a, **_k):
+    pass
+
+
+def estimate_memory(n_texels: int, settings: BakeSettings) -> int:
+    """Peak bytes the lightmap bake needs for ``n_texels`` (operator + per-texel arrays)."""
+    return int(n_texels) * (settings.gather_samples * BYTES_PER_RAY + BYTES_PER_TEXEL)
+
+
+def check_output(out_path: str, scene) -> None:
+    """Refuse outputs that would overwrite an input layer or cannot be written."""
+    out_real = os.path.realpath(out_path)
+    for ident in scene.layer_identifiers:
+        if ident and os.path.realpath(ident) == out_real:
+            raise OutputError("output path is one of the stage's input layers; refusing to overwrite it",
+                              file=out_path)
+    folder = os.path.dirname(out_real) or "."
+    if not os.path.isdir(folder):
+        raise OutputError(f"output folder {folder} does not exist", file=out_path)
+    if not os.access(folder, os.W_OK):
+        raise OutputError(f"output folder {folder} is not writable", file=out_path)
+    ext = os.path.splitext(out_path)[1].lower()
+    if ext not in (".usda", ".usdc", ".usd"):
+        raise OutputError("output must end in .usda, .usdc or .usd", file=out_path)
+
+
+def bake_stage(stage_path: str, out_path: str, *, quality=None, samples=None, bounces=None, seed=None,
+               texels_per_metre=None, encoding=None, lit=False, strict=False, load_payloads=True,
+               progress=None, light_sets=True, settings: BakeSettings | None = None) -> BakeReport:
+    """Bake ``stage_path`` and write the bake layer ``out_path`` (+ EXR pages next to it).
+
+    Options left None come from the stage's UberBakeSettings, then the preset.
+    Returns a BakeReport; raises an UberBakeError subclass for input/output problems.
+    """
+    from uberbake.usd_io.read import read_stage
+
+    progress = progress or _noop
+    progress("read", 0, 1)
+    scene = read_stage(stage_path, load_payloads=load_payloads, strict=strict)
+    progress("read", 1, 1)
+    check_output(out_path, scene)
+    if settings is None:
+        settings = resolve_settings(scene.settings, quality, gather_samples=samples, max_bounces=bounces,
+                                    seed=seed, texels_per_metre=texels_per_metre, encoding=encoding)
+    result = bake_scene(scene, settings, progress=progress)
+
+    from uberbake.usd_io.write import write_bake
+
+    progress("write", 0, 1)
+    paths = write_bake(scene, settings, result, out_path, lit=lit)
+    progress("write", 1, 1)
+    atlas, texels = result["atlas"], result["texels"]
+    return BakeReport(
+        stage_path=stage_path, out_path=out_path, lit_path=paths.get("lit"),
+        image_paths=paths["images"], n_texels=texels.n, n_valid_texels=int(texels.valid.sum()),
+        n_pages=len(atlas.page_sizes), page_sizes=[tuple(int(v) for v in s) for s in atlas.page_sizes],
+        utilisation=[float(u) for u in atlas.utilisation], rays_traced=result["rays_traced"],
+        bounces_done=result["bounces_done"], per_bounce_energy=result["per_bounce_energy"],
+        settings=asdict(settings), diagnostics=scene.diagnostics, stats=result["stats"],
+    )
+
+
+def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
+    """Bake a BakeScene's lightmaps in memory. Returns a dict of results (see keys below).
+
+    keys: atlas, texels, E (n,3) stored irradiance along the normal, sh (n,4,3) stored
+    incident-radiance SH, pages (LightmapPages), rays_traced, bounces_done,
+    per_bounce_energy, stats.
+    """
+    from uberbake.bake.direct import direct_light, sky_radiance
+    from uberbake.bake.texels import rasterize_texels
+    from uberbake.bake.transport import build_transport, project_sh, solve_bounces
+    from uberbake.bake.unwrap import build_atlas, estimate_texels
+    from uberbake.raytrace import RayTracer
+
+    progress = progress or _noop
+    lightmapped = [i for i, m in enumerate(scene.meshes) if m.receive == "lightmap"]
+    if not lightmapped:
+        raise BakeInputError("no lightmapped geometry: every mesh has uberbake:receive other than "
+                             "'lightmap' (or the stage has no meshes)", file=scene.stage_path)
+    has_emission = any(np.any(np.asarray(m.emissive) > 0) for m in scene.materials)
+    if not scene.lights and not has_emission:
+        raise BakeInputError("the stage has no lights and no emissive surfaces: nothing to bake",
+                             file=scene.stage_path)
+
+    est = estimate_texels(scene, settings)
+    need = estimate_memory(est, settings)
+    if need > settings.memory_budget_bytes:
+        raise BakeInputError(
+            f"the bake would need about {need / 2**30:.1f} GiB for {est:,} texels at "
+            f"{settings.gather_samples} samples (budget {settings.memory_budget_bytes / 2**30:.1f} GiB); "
+            f"lower --texelsPerUnit (now {settings.texels_per_metre:g}/m) or --samples",
+            file=scene.stage_path)
+
+    rng = np.random.default_rng(np.random.SeedSequence(settings.seed))
+    gather_rng, light_rng = [np.random.default_rng(s) for s in np.random.SeedSequence(settings.seed).spawn(2)]
+    del rng
+
+    atlas = build_atlas(scene, settings, progress=progress)
+    casters = np.array([scene.meshes[m].casts_shadows for m in range(len(scene.meshes))], bool)
+    include = casters[scene.tri_mesh] if len(casters) else None
+    tracer = RayTracer(scene.tri_vertices, include=include, diagonal=scene.diagonal)
+
+    progress("rasterise", 0, 1)
+    texels = rasterize_texels(scene, atlas, tracer=tracer)
+    progress("rasterise", 1, 1)
+    if texels.n == 0:
+        raise BakeInputError("lightmapped geometry covers no texels at this density; raise --texelsPerUnit",
+                             file=scene.stage_path)
+    receiver_mesh = scene.tri_mesh[texels.tri]
+
+    # Lights by role: dome lights come through the gather rays' misses.
+    domes = [i for i, l in enumerate(scene.lights) if l.kind == "dome"]
+    baked = [i for i, l in enumerate(scene.lights) if l.kind != "dome" and l.direct == "baked"]
+    runtime = [i for i, l in enumerate(scene.lights) if l.kind != "dome" and l.direct != "baked"]
+    dome_lights = [scene.lights[i] for i in domes]
+    sky = (lambda d: sky_radiance(dome_lights, d)) if dome_lights else None
+    dome_runtime = bool(domes) and all(scene.lights[i].direct != "baked" for i in domes)
+
+    transport = build_transport(tracer, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
+                                n_rays=settings.gather_samples, rng=gather_rng, sky=sky, progress=progress)
+
+    shadow_tracers = _shadow_tracers(scene, tracer, baked + runtime)
+    progress("direct", 0, 1)
+    nc = (settings.sh_order + 1) ** 2
+    E_baked = np.zeros((texels.n, 3))
+    sh_baked = np.zeros((texels.n, nc, 3))
+    E_rt = np.zeros((texels.n, 3))
+    rays = 0
+    for ids, E_acc, sh_acc in ((baked, E_baked, sh_baked), (runtime, E_rt, None)):
+        if not ids:
+            continue
+        d = direct_light(scene.lights, ids, tracer, texels.position, texels.normal, receiver_mesh,
+                         n_samples=settings.light_samples, rng=light_rng, shadow_tracers=shadow_tracers,
+                         sh_order=settings.sh_order, geo_normals=texels.geo_normal, include_dome=False)
+        E_acc += d.E
+        if sh_acc is not None:
+            sh_acc += d.sh[:, :nc]
+        rays += d.rays
+    progress("direct", 1, 1)
+
+    E_stored0 = E_baked + transport.emission_E
+    E_source0 = E_stored0 + E_rt
+    if sky is not None:
+        if dome_runtime:
+            E_source0 = E_source0 + transport.sky_E
+        else:
+            E_stored0 = E_stored0 + transport.sky_E
+            E_source0 = E_source0 + transport.sky_E
+
+    progress("bounces", 0, 1)
+    res = solve_bounces(transport, texels.albedo, E_source0, max_bounces=settings.max_bounces,
+                        tolerance=settings.bounce_tolerance)
+    E = res.E_total - (E_source0 - E_stored0)
+    sh = project_sh(transport, res.L_out, sh_baked)
+    if sky is not None and dome_runtime:
+        sh = sh - transport.sky_SH
+    progress("bounces", 1, 1)
+    E = np.maximum(finite_or_raise("irradiance", E), 0.0)
+    finite_or_raise("SH", sh)
+
+    progress("encode", 0, 1)
+    pages = encode_pages(texels, atlas, E, sh, settings)
+    progress("encode", 1, 1)
+    stats = {
+        "transport_bytes": int(getattr(transport, "nbytes", 0)),
+        "hit_fraction": float(getattr(transport, "hit_fraction", 0.0)),
+    }
+    return dict(atlas=atlas, texels=texels, E=E, sh=sh, pages=pages,
+                rays_traced=int(tracer.rays_traced + rays), bounces_done=int(res.bounces_done),
+                per_bounce_energy=[float(e) for e in res.per_bounce_energy], stats=stats)
+
+
+def _shadow_tracers(scene, tracer, light_ids):
+    """Per-light tracers for lights whose shadow link excludes some shadow casters."""
+    from uberbake.raytrace import RayTracer
+
+    out = {}
+    casters = np.array([m.casts_shadows for m in scene.meshes], bool)
+    for i in light_ids:
+        link = scene.lights[i].shadow_link
+        if link is None:
+            continue
+        link = np.asarray(link, bool)
+        if np.array_equal(link & casters, casters):
+            continue
+        out[i] = RayTracer(scene.tri_vertices, include=(link & casters)[scene.tri_mesh], diagonal=scene.diagonal)
+    return out
+
+
+def encode_pages(texels, atlas, E, sh, settings: BakeSettings) -> LightmapPages:
+    """Encode texel irradiance into page images (AHD or raw L1 SH) and dilate the padding."""
+    from uberbake.bake.texels import dilate
+    from uberbake.encode import ahd as ahd_mod
+    from uberbake.encode import sh as sh_mod
+
+    irr_sh = sh_mod.irradiance_sh(sh[:, :4])
+    if settings.encoding == "ahd":
+        enc = ahd_mod.fit_ahd(irr_sh, texels.normal.astype(np.float64), E_n=E,
+                              tangent_frame=(texels.tangent, texels.bitangent))
+        names, values = ahd_mod.channels(enc)
+    else:
+        names, values = sh_mod.channels(irr_sh)
+    values = finite_or_raise("encoded lightmap", np.asarray(values, np.float32))
+    pages = []
+    for p, (w, h) in enumerate(atlas.page_sizes):
+        sel = (texels.page == p) & texels.valid
+        img = np.zeros((int(h), int(w), values.shape[1]), np.float32)
+        filled = np.zeros((int(h), int(w)), bool)
+        img[texels.y[sel], texels.x[sel]] = values[sel]
+        filled[texels.y[sel], texels.x[sel]] = True
+        img = dilate(img, filled, iterations=max(2, settings.padding + 1))
+        pages.append({n: np.ascontiguousarray(img[:, :, c]) for c, n in enumerate(names)})
+    return LightmapPages(channels=pages, encoding=settings.encoding)

@@ -1,0 +1,132 @@
+"""Ask a bake a question: irradiance at world-space points with normals.
+
+Evaluated the way the run time would: find the surface under the point (a
+short ray along -n, then +n), its lightmap texels (the triangle's atlas UVs),
+bilinear filter the encoded page, decode for the query normal. Points no
+baked storage covers answer 0 with source "none" — never NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uberbake.errors import UberBakeError
+
+
+@dataclass(frozen=True)
+class SampleResult:
+    """irradiance : (n, 3) float64; source : (n,) str ('lightmap' | 'none')."""
+
+    irradiance: np.ndarray
+    source: np.ndarray
+
+
+def parse_weights(text: str) -> dict:
+    """'NAME=W[,NAME=W...]' with W a float or r:g:b -> {name: (3,) float}."""
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        if "=" not in item:
+            raise UberBakeError(f"bad weight {item!r}: expected NAME=W or NAME=r:g:b")
+        name, w = item.split("=", 1)
+        try:
+            vals = [float(v) for v in w.split(":")]
+        except ValueError:
+            raise UberBakeError(f"bad weight {item!r}: {w!r} is not a number or r:g:b")
+        if len(vals) not in (1, 3) or not np.all(np.isfinite(vals)):
+            raise UberBakeError(f"bad weight {item!r}: expected one value or three (r:g:b), finite")
+        out[name.strip()] = np.array(vals * 3 if len(vals) == 1 else vals, np.float64)
+    return out
+
+
+class Bake:
+    """A bake layer opened for queries (``open_bake(path)``)."""
+
+    def __init__(self, data):
+        from uberbake.raytrace import RayTracer
+
+        self.data = data
+        scene = data.scene
+        self.tracer = RayTracer(scene.tri_vertices, diagonal=scene.diagonal)
+        names = list(data.pages[0].keys()) if data.pages else []
+        self.channel_names = names
+        self.page_stack = [np.stack([pg[n] for n in names], axis=-1) for pg in data.pages]
+
+    def find_surface(self, points: np.ndarray, normals: np.ndarray):
+        """(tri (n,) int64 -1 = none, bary (n,3)) of the surface under each point."""
+        n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+        delta = np.maximum(self.tracer.epsilon(points) * 16, 1e-4 * self.tracer.diagonal)
+        best_tri = np.full(len(points), -1, np.int64)
+        best_t = np.full(len(points), np.inf)
+        best_uv = np.zeros((len(points), 2))
+        for sign in (1.0, -1.0):
+            o = points + sign * n * delta[:, None]
+            h = self.tracer.intersect(o, -sign * n, tfar=2 * delta)
+            better = h.hit & (np.abs(h.t - delta) < best_t)
+            best_tri[better] = h.tri[better]
+            best_t[better] = np.abs(h.t[better] - delta[better])
+            best_uv[better] = np.stack([h.u, h.v], 1)[better]
+        bary = np.stack([1 - best_uv[:, 0] - best_uv[:, 1], best_uv[:, 0], best_uv[:, 1]], 1)
+        return best_tri, bary
+
+    def _surface_normal(self, tri, bary):
+        scene = self.data.scene
+        out = np.zeros((len(tri), 3))
+        for mi, mesh in enumerate(scene.meshes):
+            sel = np.flatnonzero((tri >= 0) & (scene.tri_mesh[np.maximum(tri, 0)] == mi))
+            if sel.size == 0:
+                continue
+            t = tri[sel]
+            nrm = mesh.normals[scene.tri_local[t]]  # (k,3,3) object space
+            n_obj = (nrm * bary[sel][:, :, None]).sum(1)
+            M = mesh.instances[scene.tri_instance[t]][:, :3, :3]
+            inv_t = np.linalg.inv(M).transpose(0, 2, 1)
+            n_w = np.einsum("kj,kij->ki", n_obj, inv_t)
+            out[sel] = n_w
+        return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)
+
+    def sample(self, points, normals, weights=None) -> SampleResult:
+        """Irradiance (n,3) at points (n,3) for normals (n,3), plus which storage answered."""
+        from uberbake.encode import decode_channels
+
+        points = np.asarray(points, np.float64)
+        normals = np.asarray(normals, np.float64)
+        nq = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+        tri, bary = self.find_surface(points, nq)
+        d = self.data
+        page = np.where(tri >= 0, d.tri_page[np.maximum(tri, 0)], -1)
+        out = np.zeros((len(points), 3))
+        src = np.array(["none"] * len(points), dtype=object)
+        ok = page >= 0
+        if ok.any():
+            px = (d.tri_uv_px[tri[ok]] * bary[ok][:, :, None]).sum(1)
+            vals = np.zeros((ok.sum(), len(self.channel_names)))
+            for p in np.unique(page[ok]):
+                m = page[ok] == p
+                vals[m] = bilinear(self.page_stack[p], px[m])
+            n_surf = self._surface_normal(tri[ok], bary[ok])
+            out[ok] = decode_channels(d.encoding, self.channel_names, vals, nq[ok], n_surf)
+            src[ok] = "lightmap"
+        out = np.where(np.isfinite(out), out, 0.0)
+        return SampleResult(irradiance=out, source=src.astype(str))
+
+
+def bilinear(img: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of img (H, W, C) at pixel coordinates px (n, 2) (centres at +0.5), clamped."""
+    h, w = img.shape[:2]
+    x = px[:, 0] - 0.5
+    y = px[:, 1] - 0.5
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    x0c, x1c = np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)
+    y0c, y1c = np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1)
+    return ((1 - fx) * (1 - fy) * img[y0c, x0c] + fx * (1 - fy) * img[y0c, x1c]
+            + (1 - fx) * fy * img[y1c, x0c] + fx * fy * img[y1c, x1c])
+
+
+def open_bake(path: str) -> Bake:
+    from uberbake.usd_io.read_bake import load_bake
+
+    return Bake(load_bake(path))

@@ -1,0 +1,130 @@
+"""Read a bake layer back: the composed lit stage, lightmap UVs and pages.
+
+Used by ``uberbake sample`` (and later the runtime): it composes [bake, stage]
+exactly as a pipeline would layer it, reads the scene through the normal
+reader, and rebuilds each triangle's atlas coordinates from the authored
+lightmap UV primvars (atlas space for plain meshes; chart space times the
+instance root's ``primvars:uberbake:lightmapScaleOffset`` for instances).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from uberbake.errors import StageOpenError
+
+
+@dataclass(frozen=True)
+class BakeData:
+    """A bake layer, read back.
+
+    scene : BakeScene of the lit composition.
+    info : the layer's customLayerData['uberbake'] dict.
+    encoding : 'ahd' | 'sh'.
+    pages : list of dict channel -> (H, W) float32.
+    tri_page : (T,) int32 page of each flat triangle (-1: not lightmapped).
+    tri_uv_px : (T, 3, 2) float32 atlas pixel coordinates of the corners.
+    """
+
+    bake_path: str
+    stage_path: str
+    info: dict
+    scene: object
+    encoding: str
+    pages: list
+    tri_page: np.ndarray
+    tri_uv_px: np.ndarray
+
+
+def load_bake(bake_path: str) -> BakeData:
+    from pxr import Sdf, Usd
+
+    from uberbake.images import read_exr
+    from uberbake.usd_io import schema as S
+    from uberbake.usd_io.read import read_stage
+
+    if not os.path.exists(bake_path):
+        raise StageOpenError("bake layer does not exist", file=bake_path)
+    try:
+        layer = Sdf.Layer.FindOrOpen(bake_path)
+    except Exception as e:  # pxr raises Tf.ErrorException
+        raise StageOpenError(f"cannot open bake layer: {str(e).strip().splitlines()[-1]}", file=bake_path)
+    if layer is None:
+        raise StageOpenError("cannot open bake layer", file=bake_path)
+    info = dict(layer.customLayerData.get("uberbake", {}))
+    if not info:
+        raise StageOpenError("not an UberBake bake layer (no customLayerData 'uberbake')", file=bake_path)
+    folder = os.path.dirname(os.path.abspath(bake_path))
+    stage_path = os.path.normpath(os.path.join(folder, info["stage"]))
+    root = Sdf.Layer.CreateAnonymous("query.usda")
+    root.subLayerPaths = [os.path.abspath(bake_path), stage_path]
+    stage = Usd.Stage.Open(root)
+    scene = read_stage(stage)
+
+    res = stage.GetPrimAtPath("/UberBakeResult")
+    if not res:
+        raise StageOpenError("bake layer has no /UberBakeResult prim", file=bake_path)
+    page_paths = [p.resolvedPath or os.path.join(folder, p.path) for p in res.GetAttribute(S.NS + "pages").Get()]
+    pages = [read_exr(p)[0] for p in page_paths]
+    encoding = str(res.GetAttribute(S.NS + "encoding").Get())
+
+    assets = None
+    if info.get("assets"):
+        assets = Sdf.Layer.FindOrOpen(os.path.join(folder, info["assets"]))
+    T = scene.n_triangles
+    tri_page = np.full(T, -1, np.int32)
+    tri_uv = np.zeros((T, 3, 2), np.float32)
+    sizes = [next(iter(pg.values())).shape for pg in pages]  # (H, W)
+    for mi, mesh in enumerate(scene.meshes):
+        sel = np.flatnonzero(scene.tri_mesh == mi)
+        if sel.size == 0:
+            continue
+        local = scene.tri_local[sel]
+        inst = scene.tri_instance[sel]
+        if mesh.prototype is None:
+            uv = mesh.uv_sets.get(mesh.lightmap_uv)
+            pa = stage.GetPrimAtPath(mesh.path).GetAttribute(S.NS + "lightmap:page")
+            if uv is None or not pa or pa.Get() is None:
+                continue
+            tri_page[sel] = int(pa.Get())
+            tri_uv[sel] = uv[local]
+        else:
+            uv = mesh.uv_sets.get(mesh.lightmap_uv)
+            if uv is None and assets is not None and mesh.asset_path:
+                uv = _asset_uv(assets, mesh)
+            if uv is None:
+                continue
+            so = np.zeros((len(mesh.instance_paths), 4), np.float32)
+            pg = np.full(len(mesh.instance_paths), -1, np.int32)
+            for k, root_path in enumerate(mesh.instance_paths):
+                prim = stage.GetPrimAtPath(root_path)
+                a = prim.GetAttribute("primvars:" + S.NS + "lightmapScaleOffset") if prim else None
+                b = prim.GetAttribute("primvars:" + S.NS + "lightmapPage") if prim else None
+                if a and a.Get() is not None and b and b.Get() is not None:
+                    so[k] = np.array(a.Get(), np.float32)
+                    pg[k] = int(b.Get())
+            tri_page[sel] = pg[inst]
+            tri_uv[sel] = uv[local] * so[inst][:, None, :2] + so[inst][:, None, 2:]
+    # UV -> pixel coordinates of the page (v up, rows down)
+    for p, (h, w) in enumerate(sizes):
+        m = tri_page == p
+        tri_uv[m, :, 0] *= w
+        tri_uv[m, :, 1] = (1.0 - tri_uv[m, :, 1]) * h
+    return BakeData(bake_path=bake_path, stage_path=stage_path, info=info, scene=scene, encoding=encoding,
+                    pages=pages, tri_page=tri_page, tri_uv_px=tri_uv)
+
+
+def _asset_uv(assets_layer, mesh):
+    """Per-corner chart UVs of a prototype mesh from the asset UV layer."""
+    spec = assets_layer.GetPrimAtPath(mesh.asset_path)
+    if spec is None:
+        return None
+    vals = spec.attributes.get("primvars:" + mesh.lightmap_uv)
+    idx = spec.attributes.get("primvars:" + mesh.lightmap_uv + ":indices")
+    if vals is None or idx is None or mesh.corner_fv is None:
+        return None
+    values = np.asarray(vals.default, np.float32)
+    indices = np.asarray(idx.default, np.int64)
+    return values[indices[np.asarray(mesh.corner_fv)]]

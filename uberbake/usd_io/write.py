@@ -1,0 +1,208 @@
+"""Bake results -> an over-layer (Sdf API) + EXR pages, written atomically.
+
+Layout of what is written (docs/bake-layer.md):
+
+* ``OUT`` (.usda/.usdc): an over-layer on the level's prim paths. Per lightmapped,
+  non-instanced mesh: the lightmap UV primvar (texCoord2f[], faceVarying, indexed)
+  in *atlas* space, ``uberbake:lightmap:page`` (int), ``uberbake:lightmap:texture``
+  (asset, relative to OUT) and ``uberbake:lightmap:encoding``. Per instance root of
+  an instanced mesh: ``primvars:uberbake:lightmapScaleOffset`` (float4, constant,
+  inherited by the prototype's meshes: atlas UV = chart UV * xy + zw) and
+  ``primvars:uberbake:lightmapPage`` (int). ``/UberBakeResult`` (a Scope) lists the
+  pages, the encoding, the settings and the input hash in its customData.
+* ``OUT_assets.usda``: the chart UVs of meshes inside instance prototypes, authored
+  on the *asset's* prim paths, for an asset pipeline to sublayer over the asset
+  (instance proxies cannot be edited from the level).
+* ``<imageDir>/<stem>.<hash>.page<N>.exr``: one multi-channel EXR per page.
+* with ``lit``: ``OUT_lit.usda`` sublayering [OUT, stage].
+
+Atomicity: images first (each written to a temp file and renamed; names carry a
+content hash, so a half-finished bake never overwrites the images an existing
+layer uses), then the layers (temp + rename). Stale images of earlier bakes of
+the same layer are removed only after the new layer is in place.
+"""
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import tempfile
+
+import numpy as np
+
+
+def _atomic_export(layer, path: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    ext = os.path.splitext(path)[1]
+    fd, tmp = tempfile.mkstemp(prefix=".uberbake-", suffix=ext, dir=folder)
+    os.close(fd)
+    try:
+        if not layer.Export(tmp):
+            raise OSError(f"USD could not write {tmp}")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _relpath(target: str, start_file: str) -> str:
+    rel = os.path.relpath(os.path.abspath(target), os.path.dirname(os.path.abspath(start_file)))
+    rel = rel.replace(os.sep, "/")
+    return rel if rel.startswith(".") else "./" + rel
+
+
+def _fv_primvar(mesh, uv_corners: np.ndarray):
+    """Per-corner UVs (t,3,2) -> (values (3t,2), indices (n_fv,)) for an indexed faceVarying primvar."""
+    t = uv_corners.shape[0]
+    values = uv_corners.reshape(-1, 2).astype(np.float32)
+    n_fv = int(mesh.n_face_vertices) if mesh.n_face_vertices else 3 * t
+    indices = np.zeros(n_fv, np.int32)
+    if mesh.corner_fv is not None:
+        indices[np.asarray(mesh.corner_fv).reshape(-1)] = np.arange(3 * t, dtype=np.int32)
+    else:
+        indices[: 3 * t] = np.arange(3 * t, dtype=np.int32)
+    return values, indices
+
+
+def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = False) -> dict:
+    """Write the bake layer, asset UV layer, EXR pages (and the lit wrapper). Returns paths written."""
+    from pxr import Sdf, Vt
+
+    from uberbake.images import write_exr
+    from uberbake.usd_io import schema as S
+
+    atlas, pages = result["atlas"], result["pages"]
+    out_path = os.path.abspath(out_path)
+    folder = os.path.dirname(out_path)
+    stem = os.path.splitext(os.path.basename(out_path))[0]
+    img_dir = os.path.join(folder, settings.image_dir)
+    os.makedirs(img_dir, exist_ok=True)
+
+    # 1. images, content-hashed names
+    digest = hashlib.sha256()
+    for page in pages.channels:
+        for name in sorted(page):
+            digest.update(name.encode())
+            digest.update(np.ascontiguousarray(page[name]).tobytes())
+    tag = digest.hexdigest()[:10]
+    image_paths = []
+    meta = {"uberbakeEncoding": pages.encoding, "uberbakeStage": os.path.basename(scene.stage_path)}
+    for p, page in enumerate(pages.channels):
+        path = os.path.join(img_dir, f"{stem}.{tag}.page{p}.exr")
+        write_exr(path, page, half=True, metadata=meta)
+        image_paths.append(path)
+
+    # 2. layers
+    fmt = os.path.splitext(out_path)[1]
+    layer = Sdf.Layer.CreateAnonymous("bake" + fmt)
+    assets = Sdf.Layer.CreateAnonymous("assets.usda")
+    rel_images = [_relpath(p, out_path) for p in image_paths]
+    written_meshes = 0
+    with Sdf.ChangeBlock():
+        for mi, mesh in enumerate(scene.meshes):
+            uv = atlas.mesh_uv[mi] if mi < len(atlas.mesh_uv) else None
+            if uv is None or mesh.receive != S.RECEIVE_LIGHTMAP:
+                continue
+            sel = np.flatnonzero(atlas.placement_mesh == mi)
+            if mesh.prototype is None and len(sel) == 1:
+                so = atlas.placement_scale_offset[sel[0]]
+                page = int(atlas.placement_page[sel[0]])
+                uv_atlas = uv * so[:2] + so[2:]
+                spec = Sdf.CreatePrimInLayer(layer, mesh.path)
+                _author_uv(spec, mesh, uv_atlas, Sdf, Vt)
+                _attr(spec, S.NS + "lightmap:page", Sdf.ValueTypeNames.Int, page)
+                _attr(spec, S.NS + "lightmap:texture", Sdf.ValueTypeNames.Asset, Sdf.AssetPath(rel_images[page]))
+                _attr(spec, S.NS + "lightmap:encoding", Sdf.ValueTypeNames.Token, pages.encoding)
+                written_meshes += 1
+            else:
+                # prototype charts on the asset's paths; placements on each instance root
+                for k in sel:
+                    inst = int(atlas.placement_instance[k])
+                    root = mesh.instance_paths[inst] if inst < len(mesh.instance_paths) else ""
+                    if not root:
+                        continue
+                    so = atlas.placement_scale_offset[k]
+                    page = int(atlas.placement_page[k])
+                    rspec = Sdf.CreatePrimInLayer(layer, root)
+                    a = _attr(rspec, "primvars:" + S.NS + "lightmapScaleOffset", Sdf.ValueTypeNames.Float4,
+                              tuple(float(v) for v in so))
+                    a.SetInfo("interpolation", "constant")
+                    b = _attr(rspec, "primvars:" + S.NS + "lightmapPage", Sdf.ValueTypeNames.Int, page)
+                    b.SetInfo("interpolation", "constant")
+                    _attr(rspec, S.NS + "lightmap:texture", Sdf.ValueTypeNames.Asset, Sdf.AssetPath(rel_images[page]))
+                asset_path = mesh.asset_path
+                target = asset_path or mesh.path
+                aspec = Sdf.CreatePrimInLayer(assets, target)
+                _author_uv(aspec, mesh, uv, Sdf, Vt)
+                written_meshes += 1
+
+        res = Sdf.CreatePrimInLayer(layer, "/UberBakeResult")
+        res.specifier = Sdf.SpecifierDef
+        res.typeName = "Scope"
+        _attr(res, S.NS + "pages", Sdf.ValueTypeNames.AssetArray, Sdf.AssetPathArray(rel_images))
+        _attr(res, S.NS + "encoding", Sdf.ValueTypeNames.Token, pages.encoding)
+        _attr(res, S.NS + "pageSizes", Sdf.ValueTypeNames.Int2Array,
+              Vt.Vec2iArray.FromNumpy(np.asarray(atlas.page_sizes, np.int32).reshape(-1, 2)))
+
+    info = {
+        "version": 1,
+        "stage": _relpath(scene.stage_path, out_path),
+        "inputHash": scene.input_hash,
+        "encoding": pages.encoding,
+        "settings": json.dumps({k: v for k, v in vars(settings).items()}, sort_keys=True, default=str),
+        "texels": int(result["texels"].n),
+        "raysTraced": int(result["rays_traced"]),
+        "bounces": int(result["bounces_done"]),
+        "metersPerUnit": float(scene.meters_per_unit),
+        "assets": stem + "_assets.usda" if len(assets.rootPrims) else "",
+    }
+    layer.customLayerData = {"uberbake": info}
+    layer.documentation = f"UberBake lightmap bake of {os.path.basename(scene.stage_path)}; sublayer over the level."
+
+    paths = {"layer": out_path, "images": image_paths}
+    if len(assets.rootPrims):
+        apath = os.path.join(folder, stem + "_assets.usda")
+        assets.customLayerData = {"uberbake": {"role": "asset lightmap UVs", "bake": os.path.basename(out_path)}}
+        _atomic_export(assets, apath)
+        paths["assets"] = apath
+    _atomic_export(layer, out_path)
+    if lit:
+        lit_layer = Sdf.Layer.CreateAnonymous("lit.usda")
+        # The asset UV layer is not sublayered here: it authors the *asset's* paths
+        # and belongs over the asset file, not over the level.
+        subs = [_relpath(out_path, out_path), _relpath(scene.stage_path, out_path)]
+        lit_layer.subLayerPaths = subs
+        lit_layer.documentation = "UberBake lit level: the bake layer over the level."
+        lpath = os.path.join(folder, stem + "_lit.usda")
+        _atomic_export(lit_layer, lpath)
+        paths["lit"] = lpath
+    # 3. remove stale images of earlier bakes of this layer
+    keep = set(os.path.abspath(p) for p in image_paths)
+    for old in glob.glob(os.path.join(img_dir, f"{glob.escape(stem)}.*.page*.exr")):
+        if os.path.abspath(old) not in keep:
+            try:
+                os.unlink(old)
+            except OSError:
+                pass
+    return paths
+
+
+def _attr(spec, name, type_name, value):
+    from pxr import Sdf
+
+    a = spec.attributes.get(name) if hasattr(spec.attributes, "get") else None
+    if a is None:
+        a = Sdf.AttributeSpec(spec, name, type_name)
+    a.default = value
+    return a
+
+
+def _author_uv(spec, mesh, uv_corners, Sdf, Vt):
+    values, indices = _fv_primvar(mesh, np.asarray(uv_corners, np.float32))
+    a = _attr(spec, "primvars:" + mesh.lightmap_uv, Sdf.ValueTypeNames.TexCoord2fArray,
+              Vt.Vec2fArray.FromNumpy(values))
+    a.SetInfo("interpolation", "faceVarying")
+    _attr(spec, "primvars:" + mesh.lightmap_uv + ":indices", Sdf.ValueTypeNames.IntArray,
+          Vt.IntArray.FromNumpy(indices))
