@@ -218,19 +218,14 @@ def _shadow_tracers(scene, tracer, light_ids):
 
 
 def encode_pages(texels, atlas, E, sh, settings: BakeSettings) -> LightmapPages:
-    """Encode texel irradiance into page images (AHD or raw L1 SH) and dilate the padding."""
+    """Encode texel irradiance into page images (AHD or raw SH) and dilate the padding."""
     from uberbake.bake.texels import dilate
-    from uberbake.encode import ahd as ahd_mod
-    from uberbake.encode import sh as sh_mod
+    from uberbake.encode import encode_texels, match_irradiance
 
-    irr_sh = sh_mod.irradiance_sh(sh[:, :4])
-    if settings.encoding == "ahd":
-        enc = ahd_mod.fit_ahd(irr_sh, texels.normal.astype(np.float64), E_n=E,
-                              tangent_frame=(texels.tangent, texels.bitangent))
-        names, values = ahd_mod.channels(enc)
-    else:
-        names, values = sh_mod.channels(irr_sh)
-    values = finite_or_raise("encoded lightmap", np.asarray(values, np.float32))
+    normals = texels.normal.astype(np.float64)
+    sh = match_irradiance(sh, normals, E)
+    names, values = encode_texels(settings.encoding, sh, normals)
+    values = finite_or_raise("encoded lightmap", values)
     pages = []
     for p, (w, h) in enumerate(atlas.page_sizes):
         sel = (texels.page == p) & texels.valid
