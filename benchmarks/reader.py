@@ -1,0 +1,156 @@
+"""Reader benchmark: read_stage against the bare cost of pulling the same arrays through USD.
+
+Generates a .usdc stage in a temp folder with many small meshes and a few big ones (>= 1M
+triangles in all, quads, so every face is triangulated), then times
+
+* baseline: traverse + ``points`` / ``faceVertexCounts`` / ``faceVertexIndices`` as numpy
+  arrays + each mesh's world transform (``UsdGeom.XformCache``);
+* ``read_stage``: the whole reader (validation, triangulation, normals, UVs, materials,
+  flat world arrays, hash).
+
+Usage: python benchmarks/reader.py [--small N] [--big N] [--repeat R]
+Prints a table; the target is read_stage / baseline <= 3 (docs/reader.md).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def grid(n: int, offset):
+    """(points (v,3) float32, counts (q,), indices (4q,)) of an n x n quad grid with a bump."""
+    u = np.linspace(0.0, 1.0, n + 1)
+    x, y = np.meshgrid(u, u, indexing="ij")
+    z = 0.05 * np.sin(6 * x) * np.cos(5 * y)
+    pts = np.stack([x, y, z], -1).reshape(-1, 3) + np.asarray(offset)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    v0 = (i * (n + 1) + j).ravel()
+    quads = np.stack([v0, v0 + n + 1, v0 + n + 2, v0 + 1], -1)
+    return pts.astype(np.float32), np.full(n * n, 4, np.int32), quads.ravel().astype(np.int32)
+
+
+def build(path: str, n_small: int, small_n: int, n_big: int, big_n: int) -> int:
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+    stage = Usd.Stage.CreateNew(path)
+    UsdGeom.Xform.Define(stage, "/World")
+    tris = 0
+    specs = [("Small", i, small_n) for i in range(n_small)] + [("Big", i, big_n) for i in range(n_big)]
+    for kind, i, n in specs:
+        pts, counts, idx = grid(n, (i % 50 * 1.5, i // 50 * 1.5, 0.0) if kind == "Small" else (0, 0, 2 + i))
+        m = UsdGeom.Mesh.Define(stage, f"/World/{kind}{i}")
+        m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
+        m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+        m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(idx))
+        m.CreateSubdivisionSchemeAttr("none")
+        st = UsdGeom.PrimvarsAPI(m).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
+        st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(pts[:, :2])))
+        m.AddTranslateOp().Set(Gf.Vec3d(0, 0, 0.01 * i))
+        tris += 2 * len(counts)
+    stage.Save()
+    return tris
+
+
+def baseline(path: str) -> float:
+    from pxr import Usd, UsdGeom
+
+    t0 = time.perf_counter()
+    stage = Usd.Stage.Open(path)
+    xf = UsdGeom.XformCache(Usd.TimeCode.EarliestTime())
+    total = 0
+    for prim in stage.Traverse():
+        if prim.IsA(UsdGeom.Mesh):
+            m = UsdGeom.Mesh(prim)
+            p = np.asarray(m.GetPointsAttr().Get(), dtype=np.float64)
+            c = np.asarray(m.GetFaceVertexCountsAttr().Get())
+            i = np.asarray(m.GetFaceVertexIndicesAttr().Get())
+            w = np.array(xf.GetLocalToWorldTransform(prim))
+            total += p.shape[0] + c.shape[0] + i.shape[0] + w.shape[0]
+    assert total > 0
+    return time.perf_counter() - t0
+
+
+def floor(path: str) -> float:
+    """Baseline plus the least work the output needs: fan triangulation and the flat (T,3,3)
+    float64 world-space corners (no validation, normals, UVs, materials or hash)."""
+    from pxr import Usd, UsdGeom
+
+    t0 = time.perf_counter()
+    stage = Usd.Stage.Open(path)
+    xf = UsdGeom.XformCache(Usd.TimeCode.EarliestTime())
+    out = []
+    for prim in stage.Traverse():
+        if prim.IsA(UsdGeom.Mesh):
+            m = UsdGeom.Mesh(prim)
+            p = np.asarray(m.GetPointsAttr().Get(), dtype=np.float64)
+            c = np.asarray(m.GetFaceVertexCountsAttr().Get())
+            i = np.asarray(m.GetFaceVertexIndicesAttr().Get())
+            w = np.array(xf.GetLocalToWorldTransform(prim))
+            start = np.cumsum(c) - c
+            ntri = c - 2
+            face = np.repeat(np.arange(len(c)), ntri)
+            k = np.arange(len(face)) - np.repeat(np.cumsum(ntri) - ntri, ntri)
+            c0 = start[face]
+            tri = i[np.stack([c0, c0 + k + 1, c0 + k + 2], 1)]
+            out.append((p @ w[:3, :3] + w[3, :3])[tri])
+    flat = np.concatenate(out)
+    assert flat.shape[1:] == (3, 3)
+    return time.perf_counter() - t0
+
+
+def reader(path: str) -> tuple[float, int]:
+    from uberbake.usd_io.read import read_stage
+
+    t0 = time.perf_counter()
+    scene = read_stage(path)
+    return time.perf_counter() - t0, scene.n_triangles
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Time read_stage against bare USD array reads.")
+    ap.add_argument("--small", type=int, default=2000, help="number of small meshes (default 2000, 200 tris each)")
+    ap.add_argument("--big", type=int, default=3, help="number of big meshes (default 3, ~204k tris each)")
+    ap.add_argument("--repeat", type=int, default=3, help="timed repetitions, best kept (default 3)")
+    a = ap.parse_args(argv)
+    import uberbake  # noqa: F401
+
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "reader_bench.usdc")
+        t0 = time.perf_counter()
+        tris = build(path, a.small, 10, a.big, 320)
+        t_build = time.perf_counter() - t0
+        from pxr import Sdf
+
+        # fresh processes would be fairer; here every run re-opens the layer from disk
+        def uncached(fn):
+            best, extra = float("inf"), None
+            for _ in range(a.repeat):
+                lyr = Sdf.Layer.Find(path)
+                if lyr is not None:
+                    lyr.Reload(force=True)
+                r = fn(path)
+                t, extra = (r, None) if isinstance(r, float) else r
+                best = min(best, t)
+            return best, extra
+        t_base, _ = uncached(baseline)
+        t_floor, _ = uncached(floor)
+        t_read, n = uncached(reader)
+    ratio = t_read / t_base if t_base > 0 else float("nan")
+    print(f"stage: {a.small} small + {a.big} big meshes, {tris:,} triangles (built in {t_build:.1f} s)",
+          file=sys.stderr)
+    print(f"{'step':<34}{'seconds':>10}{'M tris/s':>10}")
+    print(f"{'baseline (USD arrays + xform)':<34}{t_base:>10.3f}{tris / t_base / 1e6:>10.2f}")
+    print(f"{'floor (+ fan + world (T,3,3))':<34}{t_floor:>10.3f}{tris / t_floor / 1e6:>10.2f}")
+    print(f"{'read_stage':<34}{t_read:>10.3f}{n / t_read / 1e6:>10.2f}")
+    print(f"{'ratio read_stage / baseline':<34}{ratio:>10.2f}{'(target <= 3)':>14}")
+    print(f"{'ratio read_stage / floor':<34}{t_read / t_floor:>10.2f}")
+    return 0 if n == tris else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

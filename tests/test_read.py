@@ -1,0 +1,484 @@
+"""read_stage: geometry, normals, UVs, transforms, instancing, composition, materials, schema prims."""
+import numpy as np
+import pytest
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
+
+from uberbake import scene as sc
+from uberbake.describe import describe_scene, format_describe
+from uberbake.settings import BakeSettings
+from uberbake.usd_io import schema
+from uberbake.usd_io.read import open_stage, read_stage
+
+
+def add_mesh(stage, path, points, counts, indices, scheme="none", **extra):
+    m = UsdGeom.Mesh.Define(stage, path)
+    m.CreatePointsAttr([Gf.Vec3f(*p) for p in points])
+    m.CreateFaceVertexCountsAttr(list(counts))
+    m.CreateFaceVertexIndicesAttr(list(indices))
+    m.CreateSubdivisionSchemeAttr(scheme)
+    for k, v in extra.items():
+        m.GetPrim().GetAttribute(k).Set(v)
+    return m
+
+
+def unit_quad(stage, path, z=0.0):
+    return add_mesh(stage, path, [(0, 0, z), (1, 0, z), (1, 1, z), (0, 1, z)], [4], [0, 1, 2, 3])
+
+
+def geometric_normals(v):
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+@pytest.fixture
+def new_stage(tmp_path):
+    def make(name="s.usda"):
+        return Usd.Stage.CreateNew(str(tmp_path / name))
+    return make
+
+
+def test_ngon_fan_triangulation_holes_and_degenerates(new_stage):
+    s = new_stage()
+    # pentagon, quad, triangle, a hole quad, a 2-vertex face, a zero-area triangle
+    pts = [(0, 0, 0), (2, 0, 0), (3, 1, 0), (1, 2, 0), (-1, 1, 0),
+           (5, 0, 0), (6, 0, 0), (6, 1, 0), (5, 1, 0), (8, 0, 0), (9, 0, 0), (10, 0, 0)]
+    counts = [5, 4, 3, 4, 2, 3]
+    idx = [0, 1, 2, 3, 4, 5, 6, 7, 8, 5, 6, 7, 5, 6, 7, 8, 0, 1, 9, 10, 11]
+    m = add_mesh(s, "/M", pts, counts, idx)
+    m.CreateHoleIndicesAttr([3])
+    scene = read_stage(s)
+    (md,) = scene.meshes
+    assert md.n_triangles == 3 + 2 + 1
+    np.testing.assert_array_equal(md.face_of_triangle, [0, 0, 0, 1, 1, 2])
+    np.testing.assert_array_equal(md.triangles[:3], [[0, 1, 2], [0, 2, 3], [0, 3, 4]])
+    assert md.dropped_faces == 2      # the 2-vertex face and the collinear triangle; holes not counted
+    assert any("degenerate" in d.message and d.prim == "/M" for d in scene.diagnostics)
+    # areas preserved: pentagon area by shoelace
+    v = scene.tri_vertices
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    x, y = np.array([0, 2, 3, 1, -1.0]), np.array([0, 0, 1, 2, 1.0])
+    shoelace = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    assert area[:3].sum() == pytest.approx(shoelace)
+    assert area[3:5].sum() == pytest.approx(1.0)
+
+
+def test_winding_orientation_and_negative_scale(new_stage):
+    s = new_stage()
+    unit_quad(s, "/R")
+    left = unit_quad(s, "/L")
+    left.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    mir = unit_quad(s, "/Mirror")
+    UsdGeom.Xformable(mir).AddScaleOp().Set(Gf.Vec3f(-1, 1, 1))
+    scene = read_stage(s)
+    by = {m.path: m for m in scene.meshes}
+    for path, expect_z in (("/R", 1.0), ("/L", -1.0), ("/Mirror", 1.0)):
+        i = [m.path for m in scene.meshes].index(path)
+        v = scene.tri_vertices[scene.tri_mesh == i]
+        ng = geometric_normals(v)
+        np.testing.assert_allclose(ng[:, 2], expect_z, err_msg=path)
+        # shading normals agree with the front face (world normal = n @ inv(A).T)
+        A = by[path].instances[0][:3, :3]
+        wn = by[path].normals.reshape(-1, 3) @ np.linalg.inv(A).T
+        np.testing.assert_allclose(wn[:, 2], expect_z, atol=1e-6, err_msg=path)
+
+
+def test_normals_authored_interpolations_and_computed(new_stage):
+    s = new_stage()
+    # two triangles folded along the x axis: a "roof"
+    pts = [(0, 0, 0), (1, 0, 0), (1, 1, 1), (0, 1, 1), (1, -1, 1), (0, -1, 1)]
+    fv = add_mesh(s, "/FaceVarying", pts, [4], [0, 1, 2, 3])
+    fv.CreateNormalsAttr([(0, 0, 2)] * 4)
+    fv.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
+    uni = add_mesh(s, "/Uniform", pts, [4], [0, 1, 2, 3])
+    pv = UsdGeom.PrimvarsAPI(uni).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray, UsdGeom.Tokens.uniform)
+    pv.Set([(1, 0, 0), (0, 1, 0)])
+    pv.SetIndices([1])  # indexed primvar: the single face takes element 1
+    smooth = add_mesh(s, "/Smooth", pts, [4, 4], [0, 1, 2, 3, 5, 4, 1, 0], scheme="catmullClark")
+    facet = add_mesh(s, "/Faceted", pts, [4, 4], [0, 1, 2, 3, 5, 4, 1, 0], scheme="none")
+    del smooth, facet
+    scene = read_stage(s)
+    by = {m.path: m for m in scene.meshes}
+    np.testing.assert_allclose(by["/FaceVarying"].normals, np.tile([0, 0, 1.0], (2, 3, 1)))
+    np.testing.assert_allclose(by["/Uniform"].normals, np.tile([0, 1.0, 0], (2, 3, 1)))
+    # faceted: per face normals, the two faces at +-45 degrees
+    fn = by["/Faceted"].normals
+    np.testing.assert_allclose(fn[by["/Faceted"].face_of_triangle == 0], np.tile([0, -1, 1] / np.sqrt(2), (2, 3, 1)),
+                               atol=1e-6)
+    # smooth: the shared edge vertices (0 and 1) average to +z
+    sm = by["/Smooth"]
+    on_edge = np.isin(sm.triangles, [0, 1])
+    np.testing.assert_allclose(sm.normals[on_edge], np.tile([0, 0, 1.0], (on_edge.sum(), 1)), atol=1e-6)
+    assert np.all(np.isfinite(sm.normals))
+
+
+def test_uv_sets_indexed_and_vertex(new_stage):
+    s = new_stage()
+    m = unit_quad(s, "/Q")
+    api = UsdGeom.PrimvarsAPI(m)
+    st = api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st.Set([(0, 0), (1, 0), (1, 1), (0, 1)])
+    st.SetIndices([3, 2, 1, 0])
+    uv2 = api.CreatePrimvar("uv2", Sdf.ValueTypeNames.Float2Array, UsdGeom.Tokens.vertex)
+    uv2.Set([(0.1, 0.1), (0.2, 0.1), (0.2, 0.2), (0.1, 0.2)])
+    api.CreatePrimvar("notuv", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex).Set([1, 2, 3, 4])
+    (md,) = read_stage(s).meshes
+    assert set(md.uv_sets) == {"st", "uv2"}
+    assert md.uv_sets["st"].shape == (2, 3, 2) and md.uv_sets["st"].dtype == np.float32
+    flat_st = np.array([(0, 1), (1, 1), (1, 0), (0, 0)], np.float32)  # after indices
+    np.testing.assert_allclose(md.uv_sets["st"][0], flat_st[[0, 1, 2]])
+    np.testing.assert_allclose(md.uv_sets["st"][1], flat_st[[0, 2, 3]])
+    pts_uv = np.array([(0.1, 0.1), (0.2, 0.1), (0.2, 0.2), (0.1, 0.2)], np.float32)
+    np.testing.assert_allclose(md.uv_sets["uv2"], pts_uv[md.triangles])
+
+
+def test_transforms_row_vector_and_flat_arrays(new_stage):
+    s = new_stage()
+    parent = UsdGeom.Xform.Define(s, "/P")
+    parent.AddTranslateOp().Set(Gf.Vec3d(10, 0, 0))
+    q = unit_quad(s, "/P/Q")
+    q.AddRotateZOp().Set(90.0)
+    q.AddScaleOp().Set(Gf.Vec3f(2, 2, 2))
+    scene = read_stage(s)
+    (md,) = scene.meshes
+    M = md.instances[0]
+    assert M.shape == (4, 4)
+    np.testing.assert_allclose(M[3, :3], [10, 0, 0])
+    # point (1,0,0) -> scale 2 -> rotate 90 about z -> (0,2,0) -> translate -> (10,2,0)
+    p = np.array([1.0, 0, 0, 1]) @ M
+    np.testing.assert_allclose(p[:3], [10, 2, 0], atol=1e-12)
+    np.testing.assert_allclose(scene.tri_vertices, (md.points[md.triangles] @ M[:3, :3]) + M[3, :3])
+    assert scene.tri_vertices.dtype == np.float64
+    np.testing.assert_array_equal(scene.tri_local, [0, 1])
+    np.testing.assert_allclose(scene.bounds_min, [8, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(scene.bounds_max, [10, 2, 0], atol=1e-12)
+
+
+def _instanced_stage(s, n=4):
+    proto = UsdGeom.Xform.Define(s, "/Protos/Chair")
+    s.GetPrimAtPath("/Protos").SetSpecifier(Sdf.SpecifierClass)
+    unit_quad(s, "/Protos/Chair/Seat")
+    add_mesh(s, "/Protos/Chair/Back", [(0, 0, 0), (1, 0, 0), (0, 0, 1)], [3], [0, 1, 2])
+    del proto
+    for i in range(n):
+        x = UsdGeom.Xform.Define(s, f"/World/Chair{i}")
+        x.GetPrim().GetReferences().AddInternalReference("/Protos/Chair")
+        x.GetPrim().SetInstanceable(True)
+        x.AddTranslateOp().Set(Gf.Vec3d(3 * i, 0, 0))
+
+
+def test_instances_read_once(new_stage):
+    s = new_stage()
+    _instanced_stage(s, n=4)
+    scene = read_stage(s)
+    assert len(scene.meshes) == 2
+    for md in scene.meshes:
+        assert md.prototype is not None and md.prototype.startswith("/__Prototype")
+        assert md.instances.shape == (4, 4, 4)
+        assert md.instance_paths == tuple(f"/World/Chair{i}" for i in range(4))
+        assert md.path.startswith("/World/Chair0/")
+        np.testing.assert_allclose(md.instances[:, 3, 0], [0, 3, 6, 9])
+    assert scene.n_triangles == 4 * (2 + 1)
+    seat = [i for i, m in enumerate(scene.meshes) if m.path.endswith("Seat")][0]
+    sel = scene.tri_mesh == seat
+    np.testing.assert_array_equal(np.unique(scene.tri_instance[sel]), [0, 1, 2, 3])
+    np.testing.assert_allclose(scene.tri_vertices[sel & (scene.tri_instance == 2)][0, 0], [6, 0, 0])
+
+
+def test_nested_instances(new_stage):
+    s = new_stage()
+    _instanced_stage(s, n=2)
+    # a "table set" prototype that instances chairs, itself instanced twice
+    ts = UsdGeom.Xform.Define(s, "/Protos/Set")
+    for j in range(2):
+        c = UsdGeom.Xform.Define(s, f"/Protos/Set/C{j}")
+        c.GetPrim().GetReferences().AddInternalReference("/Protos/Chair")
+        c.GetPrim().SetInstanceable(True)
+        c.AddTranslateOp().Set(Gf.Vec3d(0, 5 * j, 0))
+    del ts
+    for k in range(2):
+        x = UsdGeom.Xform.Define(s, f"/World/Set{k}")
+        x.GetPrim().GetReferences().AddInternalReference("/Protos/Set")
+        x.GetPrim().SetInstanceable(True)
+        x.AddTranslateOp().Set(Gf.Vec3d(0, 0, 100 * k))
+    scene = read_stage(s)
+    seat = [m for m in scene.meshes if m.path.endswith("Seat")]
+    assert len(seat) == 1
+    t = {tuple(np.round(m[3, :3], 6)) for m in seat[0].instances}
+    assert t == {(0, 0, 0), (3, 0, 0), (0, 0, 0 + 0), (0, 5, 0), (0, 0, 100), (0, 5, 100)}
+    assert len(seat[0].instances) == 6
+    assert "/World/Set1/C1" in seat[0].instance_paths
+
+
+def test_variant_reference_override_and_payload(new_stage, tmp_path):
+    asset = Usd.Stage.CreateNew(str(tmp_path / "asset.usda"))
+    root = UsdGeom.Xform.Define(asset, "/Asset")
+    asset.SetDefaultPrim(root.GetPrim())
+    vset = root.GetPrim().GetVariantSets().AddVariantSet("shape")
+    for name, n_faces in (("one", 1), ("two", 2)):
+        vset.AddVariant(name)
+        vset.SetVariantSelection(name)
+        with vset.GetVariantEditContext():
+            pts = [(i, 0, 0) for i in range(n_faces + 1)] + [(i, 1, 0) for i in range(n_faces + 1)]
+            idx = sum(([i, i + 1, n_faces + 2 + i, n_faces + 1 + i] for i in range(n_faces)), [])
+            add_mesh(asset, "/Asset/Geo", pts, [4] * n_faces, idx)
+    vset.SetVariantSelection("one")
+    asset.Save()
+    heavy = Usd.Stage.CreateNew(str(tmp_path / "heavy.usda"))
+    h = UsdGeom.Xform.Define(heavy, "/Heavy")
+    heavy.SetDefaultPrim(h.GetPrim())
+    unit_quad(heavy, "/Heavy/Geo")
+    heavy.Save()
+
+    s = new_stage("shot.usda")
+    a = s.DefinePrim("/World/A")
+    a.GetReferences().AddReference("./asset.usda")
+    b = s.DefinePrim("/World/B")
+    b.GetReferences().AddReference("./asset.usda")
+    b.GetVariantSets().GetVariantSet("shape").SetVariantSelection("two")
+    # a reference override: move A's mesh points up by 5
+    over = UsdGeom.Mesh(s.OverridePrim("/World/A/Geo"))
+    over.GetPointsAttr().Set([(0, 0, 5), (1, 0, 5), (0, 1, 5), (1, 1, 5)])
+    p = s.DefinePrim("/World/P")
+    p.GetPayloads().AddPayload("./heavy.usda")
+    s.Save()
+    path = str(tmp_path / "shot.usda")
+
+    scene = read_stage(path)
+    tris = {m.path: m.n_triangles for m in scene.meshes}
+    assert tris == {"/World/A/Geo": 2, "/World/B/Geo": 4, "/World/P/Geo": 2}
+    a_mesh = [m for m in scene.meshes if m.path == "/World/A/Geo"][0]
+    assert np.all(a_mesh.points[:, 2] == 5)
+    ids = scene.layer_identifiers
+    assert ids[0] == path and any(i.endswith("asset.usda") for i in ids) and any(i.endswith("heavy.usda") for i in ids)
+
+    unloaded = read_stage(path, load_payloads=False)
+    assert "/World/P/Geo" not in {m.path for m in unloaded.meshes}
+    assert not any(i.endswith("heavy.usda") for i in unloaded.layer_identifiers)
+    masked = read_stage(path, population_mask=["/World/B"])
+    assert {m.path for m in masked.meshes} == {"/World/B/Geo"}
+    assert scene.input_hash != unloaded.input_hash
+    assert read_stage(path).input_hash == scene.input_hash
+
+
+def test_visibility_purpose_and_other_gprims(new_stage):
+    s = new_stage()
+    unit_quad(s, "/Vis")
+    inv = UsdGeom.Xform.Define(s, "/Hidden")
+    inv.CreateVisibilityAttr(UsdGeom.Tokens.invisible)
+    unit_quad(s, "/Hidden/Q")
+    g = UsdGeom.Xform.Define(s, "/Guides")
+    g.CreatePurposeAttr(UsdGeom.Tokens.guide)
+    unit_quad(s, "/Guides/Q")
+    unit_quad(s, "/Proxy").CreatePurposeAttr(UsdGeom.Tokens.proxy)
+    unit_quad(s, "/Render").CreatePurposeAttr(UsdGeom.Tokens.render)
+    UsdGeom.Cube.Define(s, "/Cube")
+    scene = read_stage(s)
+    assert {m.path for m in scene.meshes} == {"/Vis", "/Render"}
+    assert any("Cube" in d.message and d.prim == "/Cube" for d in scene.diagnostics)
+
+
+def test_time_codes(new_stage):
+    s = new_stage()
+    m = unit_quad(s, "/Q")
+    pa = m.GetPointsAttr()
+    pa.Clear()
+    for t, z in ((1.0, 1.0), (3.0, 3.0)):
+        pa.Set([(0, 0, z), (1, 0, z), (1, 1, z), (0, 1, z)], t)
+    # no authored range: earliest sample
+    scene = read_stage(s)
+    assert scene.meshes[0].points[0, 2] == pytest.approx(1.0)
+    assert read_stage(s, time_code=2.0).meshes[0].points[0, 2] == pytest.approx(2.0)  # interpolated
+    assert read_stage(s, time_code=2.0).time_code == 2.0
+    s.SetStartTimeCode(3.0)
+    s.SetEndTimeCode(3.0)
+    sc3 = read_stage(s)
+    assert sc3.time_code == 3.0 and sc3.meshes[0].points[0, 2] == pytest.approx(3.0)
+
+
+def _preview_material(s, path, diffuse=None, emissive=None, texture=None, varname="st"):
+    mat = UsdShade.Material.Define(s, path)
+    sh = UsdShade.Shader.Define(s, path + "/PBR")
+    sh.CreateIdAttr("UsdPreviewSurface")
+    mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+    if diffuse is not None:
+        sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*diffuse))
+    if emissive is not None:
+        sh.CreateInput("emissiveColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*emissive))
+    if texture is not None:
+        tex = UsdShade.Shader.Define(s, path + "/Tex")
+        tex.CreateIdAttr("UsdUVTexture")
+        tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(texture)
+        tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+        rd = UsdShade.Shader.Define(s, path + "/Reader")
+        rd.CreateIdAttr("UsdPrimvarReader_float2")
+        rd.CreateInput("varname", Sdf.ValueTypeNames.Token).Set(varname)
+        tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(rd.ConnectableAPI(), "result")
+        sh.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(tex.ConnectableAPI(), "rgb")
+    return mat
+
+
+def test_materials_constant_texture_displaycolor_subsets(new_stage, tmp_path):
+    import OpenImageIO as oiio
+
+    img = np.zeros((4, 4, 3), np.float32)
+    img[:2] = (1.0, 0.5, 0.0)
+    img[2:] = (0.0, 0.5, 1.0)
+    tex_path = str(tmp_path / "albedo.exr")
+    out = oiio.ImageOutput.create(tex_path)
+    out.open(tex_path, oiio.ImageSpec(4, 4, 3, oiio.FLOAT))
+    out.write_image(img)
+    out.close()
+
+    s = new_stage()
+    red = _preview_material(s, "/Looks/Red", diffuse=(0.8, 0.1, 0.1), emissive=(0, 0, 0))
+    glow = _preview_material(s, "/Looks/Glow", diffuse=(0.5, 0.5, 0.5), emissive=(2, 3, 4))
+    texm = _preview_material(s, "/Looks/Tex", texture="./albedo.exr", varname="st1")
+    UsdShade.Material.Define(s, "/Looks/Empty")
+
+    q = unit_quad(s, "/A")
+    UsdShade.MaterialBindingAPI.Apply(q.GetPrim()).Bind(red)
+    q2 = unit_quad(s, "/B")
+    UsdShade.MaterialBindingAPI.Apply(q2.GetPrim()).Bind(texm)
+    q3 = unit_quad(s, "/C")
+    q3.CreateDisplayColorAttr([(0.2, 0.4, 0.6)])
+    unit_quad(s, "/D")
+    two = add_mesh(s, "/E", [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)], [4, 4],
+                   [0, 1, 2, 3, 1, 4, 5, 2])
+    UsdShade.MaterialBindingAPI.Apply(two.GetPrim()).Bind(red)
+    sub = UsdShade.MaterialBindingAPI(two.GetPrim()).CreateMaterialBindSubset("glowPart", [1])
+    UsdShade.MaterialBindingAPI.Apply(sub.GetPrim()).Bind(glow)
+    scene = read_stage(s)
+    mats = {m.path: m for m in scene.materials}
+    by = {m.path: m for m in scene.meshes}
+    np.testing.assert_allclose(mats["/Looks/Red"].diffuse, [0.8, 0.1, 0.1], rtol=1e-6)
+    assert scene.materials[by["/A"].material[0]].path == "/Looks/Red"
+    tm = scene.materials[by["/B"].material[0]]
+    assert tm.diffuse_texture == tex_path and tm.diffuse_uv == "st1"
+    np.testing.assert_allclose(tm.diffuse, [0.5, 0.5, 0.5], atol=1e-6)
+    dc = scene.materials[by["/C"].material[0]]
+    np.testing.assert_allclose(dc.diffuse, [0.2, 0.4, 0.6], rtol=1e-6)
+    np.testing.assert_array_equal(by["/D"].material, [-1, -1])
+    e = by["/E"]
+    names = [scene.materials[i].path for i in e.material]
+    assert names == ["/Looks/Red", "/Looks/Red", "/Looks/Glow", "/Looks/Glow"]
+    np.testing.assert_allclose(mats["/Looks/Glow"].emissive, [2, 3, 4])
+    # flat material array follows the meshes
+    for i, m in enumerate(scene.meshes):
+        np.testing.assert_array_equal(scene.tri_material[scene.tri_mesh == i], m.material)
+
+
+def test_mesh_light_is_material_emission(new_stage):
+    s = new_stage()
+    q = unit_quad(s, "/Panel")
+    q.AddScaleOp().Set(Gf.Vec3f(2, 3, 1))
+    UsdLux.MeshLightAPI.Apply(q.GetPrim())
+    api = UsdLux.LightAPI(q.GetPrim())
+    api.CreateIntensityAttr(12.0)
+    api.CreateNormalizeAttr(True)
+    api.CreateColorAttr(Gf.Vec3f(1, 0.5, 0.25))
+    scene = read_stage(s)
+    assert scene.lights == ()
+    (md,) = scene.meshes
+    em = scene.materials[md.material[0]].emissive
+    np.testing.assert_allclose(em, np.array([1, 0.5, 0.25]) * 12.0 / 6.0, rtol=1e-6)
+
+
+def test_schema_prims_and_light_linking(new_stage):
+    s = new_stage()
+    unit_quad(s, "/World/Room/Floor")
+    unit_quad(s, "/World/Room/Wall", z=1.0)
+    d = unit_quad(s, "/World/Door/Leaf", z=2.0)
+    lm = s.GetPrimAtPath("/World/Room/Wall")
+    lm.AddAppliedSchema(schema.LIGHTMAP_API)
+    lm.CreateAttribute(schema.LM_RECEIVE, Sdf.ValueTypeNames.Token).Set(schema.RECEIVE_LOCAL_GRID)
+    lm.CreateAttribute(schema.LM_TEXEL_DENSITY_SCALE, Sdf.ValueTypeNames.Float).Set(2.0)
+    lm.CreateAttribute(schema.LM_CASTS_SHADOWS, Sdf.ValueTypeNames.Bool).Set(False)
+    a = UsdLux.SphereLight.Define(s, "/World/Lights/A")
+    b = UsdLux.SphereLight.Define(s, "/World/Lights/B")
+    UsdLux.DistantLight.Define(s, "/World/Lights/Sun")
+    link = UsdLux.LightAPI(a).GetLightLinkCollectionAPI()
+    link.CreateIncludeRootAttr(False)
+    link.CreateIncludesRel().AddTarget("/World/Room")
+    link.CreateExcludesRel().AddTarget("/World/Room/Wall")
+    sh = UsdLux.LightAPI(b).GetShadowLinkCollectionAPI()
+    sh.CreateExcludesRel().AddTarget("/World/Door")
+    b.GetPrim().AddAppliedSchema(schema.LIGHT_API)
+    b.GetPrim().CreateAttribute(schema.LIGHT_DIRECT, Sdf.ValueTypeNames.Token).Set(schema.DIRECT_RUNTIME)
+
+    ls = s.DefinePrim("/World/Sets/Lamps", schema.LIGHT_SET)
+    Usd.CollectionAPI.Apply(ls, schema.LIGHT_SET_COLLECTION).CreateIncludesRel().AddTarget("/World/Lights")
+    Usd.CollectionAPI(ls, schema.LIGHT_SET_COLLECTION).CreateExcludesRel().AddTarget("/World/Lights/Sun")
+    ls.CreateAttribute(schema.LIGHT_SET_DEFAULT_WEIGHT, Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.5, 0.5, 0.5))
+    door = s.DefinePrim("/World/Door", schema.DOOR)
+    UsdGeom.Xformable(door).AddTranslateOp().Set(Gf.Vec3d(0, 0, 10))
+    door.CreateRelationship(schema.DOOR_LEAF).AddTarget("/World/Door/Leaf")
+    door.CreateAttribute(schema.DOOR_OPENING_MIN, Sdf.ValueTypeNames.Point3f).Set(Gf.Vec3f(0, 0, 0))
+    door.CreateAttribute(schema.DOOR_OPENING_MAX, Sdf.ValueTypeNames.Point3f).Set(Gf.Vec3f(1, 2, 0.1))
+    door.CreateAttribute(schema.DOOR_DEFAULT_OPENING, Sdf.ValueTypeNames.Float).Set(0.5)
+    pv = s.DefinePrim("/World/Probes", schema.PROBE_VOLUME)
+    pv.CreateRelationship(schema.PROBE_TARGETS).AddTarget("/World/Room/Wall")
+    pv.CreateAttribute(schema.PROBE_SPACING, Sdf.ValueTypeNames.Float).Set(0.1)
+    g = s.DefinePrim("/World/Global", schema.PROBE_VOLUME)
+    g.CreateAttribute(schema.PROBE_KIND, Sdf.ValueTypeNames.Token).Set(schema.PROBE_GLOBAL)
+    st = s.DefinePrim("/Settings", schema.BAKE_SETTINGS)
+    st.CreateAttribute(schema.SET_QUALITY, Sdf.ValueTypeNames.Token).Set("high")
+    st.CreateAttribute(schema.SET_SAMPLES, Sdf.ValueTypeNames.Int).Set(99)
+    UsdGeom.SetStageMetersPerUnit(s, 0.01)
+    UsdGeom.SetStageUpAxis(s, UsdGeom.Tokens.z)
+    del d
+
+    scene = read_stage(s)
+    paths = [m.path for m in scene.meshes]
+    iw, il = paths.index("/World/Room/Wall"), paths.index("/World/Door/Leaf")
+    wall = scene.meshes[iw]
+    assert (wall.receive, wall.texel_density_scale, wall.casts_shadows) == ("localGrid", 2.0, False)
+    assert scene.meshes[paths.index("/World/Room/Floor")].receive == "lightmap"
+    L = {x.path: x for x in scene.lights}
+    np.testing.assert_array_equal(L["/World/Lights/A"].light_link,
+                                  [p == "/World/Room/Floor" for p in paths])
+    assert L["/World/Lights/A"].shadow_link.all()
+    np.testing.assert_array_equal(L["/World/Lights/B"].shadow_link, [p != "/World/Door/Leaf" for p in paths])
+    assert L["/World/Lights/B"].direct == "runtime" and L["/World/Lights/A"].direct == "baked"
+    (lset,) = scene.light_sets
+    assert {scene.lights[i].path for i in lset.lights} == {"/World/Lights/A", "/World/Lights/B"}
+    np.testing.assert_allclose(lset.default_weight, [0.5, 0.5, 0.5])
+    assert lset.dynamic is True and lset.receiver_threshold == pytest.approx(1e-3)
+    (dr,) = scene.doors
+    assert dr.leaf_meshes == (il,) and dr.default_opening == 0.5
+    np.testing.assert_allclose(dr.opening_min, [0, 0, 10])
+    np.testing.assert_allclose(dr.opening_max, [1, 2, 10.1], rtol=1e-6)
+    pvs = {p.path: p for p in scene.probe_volumes}
+    lp = pvs["/World/Probes"]
+    assert lp.kind == "local" and lp.target_meshes == (iw,) and lp.spacing == pytest.approx(0.1)
+    np.testing.assert_allclose(lp.bounds_min, [0, 0, 1])
+    np.testing.assert_allclose(pvs["/World/Global"].bounds_max, scene.bounds_max)
+    assert scene.settings.quality == "high" and scene.settings.samples == 99 and scene.settings.seed is None
+    assert scene.meters_per_unit == 0.01 and scene.up_axis == "Z"
+
+    d = describe_scene(scene, BakeSettings())
+    assert d["meshes"]["count"] == 3 and d["meshes"]["by_receive"] == {"lightmap": 2, "localGrid": 1}
+    assert d["triangles"] == 6 and d["lights"]["count"] == 3
+    assert d["light_sets"][0]["members"] == ["/World/Lights/A", "/World/Lights/B"]
+    # 2 lightmapped unit quads, 8 texels/m at 0.01 m/unit -> 0.08 texels/unit
+    assert d["lightmap_texels"] == pytest.approx(2 * 0.08 ** 2)
+    text = format_describe(d)
+    assert "/World/Sets/Lamps" in text and "sphere" in text
+
+
+def test_plain_stage_defaults_and_open_stage(new_stage, tmp_path):
+    s = new_stage()
+    unit_quad(s, "/Q")
+    UsdLux.RectLight.Define(s, "/L")
+    s.Save()
+    stage = open_stage(str(tmp_path / "s.usda"))
+    scene = read_stage(stage)
+    (md,) = scene.meshes
+    assert (md.receive, md.texel_density_scale, md.lightmap_uv, md.casts_shadows) == \
+        ("lightmap", 1.0, schema.DEFAULT_LIGHTMAP_UV, True)
+    assert scene.lights[0].direct == "baked" and scene.lights[0].light_link.all()
+    assert scene.settings == sc.StageSettings()
+    assert scene.light_sets == () and scene.doors == () and scene.probe_volumes == ()
+    assert len(scene.input_hash) == 64
+    calls = []
+    read_stage(stage, progress=lambda *a: calls.append(a))
+    assert calls and calls[-1][0] in ("meshes", "lights")

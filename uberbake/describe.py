@@ -1,0 +1,129 @@
+"""What a bake would see: a JSON-able summary of a BakeScene (``uberbake inspect``).
+
+No ``pxr`` here: this works on the frozen ``BakeScene`` only. The keys of the dictionary are
+documented in docs/reader.md ("The inspect report").
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from uberbake.scene import BakeScene
+from uberbake.settings import BakeSettings, resolve_settings
+
+
+def _vec(a) -> list:
+    return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
+
+
+def mesh_world_areas(scene: BakeScene) -> np.ndarray:
+    """(n_meshes,) float64 world-space area of each mesh, summed over its instances."""
+    v = scene.tri_vertices
+    if v.shape[0] == 0:
+        return np.zeros(len(scene.meshes))
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    return np.bincount(scene.tri_mesh, weights=area, minlength=len(scene.meshes))
+
+
+def describe_scene(scene: BakeScene, settings: BakeSettings | None = None) -> dict:
+    """Summarise ``scene`` as plain JSON types (see docs/reader.md for every key).
+
+    settings : the bake settings to estimate texel counts with; None = the stage's
+        UberBakeSettings over the default preset (``resolve_settings(scene.settings)``).
+    """
+    if settings is None:
+        settings = resolve_settings(scene.settings)
+    tpu = float(settings.texels_per_unit(scene.meters_per_unit))
+    areas = mesh_world_areas(scene)
+    by_receive: dict[str, int] = {}
+    texels = 0.0
+    for m, a in zip(scene.meshes, areas):
+        by_receive[m.receive] = by_receive.get(m.receive, 0) + 1
+        if m.receive == "lightmap":
+            texels += float(a) * (tpu * float(m.texel_density_scale)) ** 2
+    instanced = [m for m in scene.meshes if m.prototype is not None]
+    by_kind: dict[str, int] = {}
+    for L in scene.lights:
+        by_kind[L.kind] = by_kind.get(L.kind, 0) + 1
+    emissive = [mt.path for mt in scene.materials if float(np.max(mt.emissive)) > 0.0]
+    lights = [scene.lights[i].path for i in range(len(scene.lights))]
+    mesh_paths = [m.path for m in scene.meshes]
+    return {
+        "stage": scene.stage_path,
+        "layers": list(scene.layer_identifiers),
+        "meters_per_unit": float(scene.meters_per_unit),
+        "up_axis": scene.up_axis,
+        "time_code": float(scene.time_code),
+        "meshes": {
+            "count": len(scene.meshes),
+            "by_receive": by_receive,
+            "dropped_faces": int(sum(m.dropped_faces for m in scene.meshes)),
+        },
+        "triangles": int(scene.n_triangles),
+        "unique_triangles": int(sum(m.n_triangles for m in scene.meshes)),
+        "instancing": {
+            "prototypes": len({m.prototype for m in instanced}),
+            "prototype_meshes": len(instanced),
+            "instances": int(sum(len(m.instances) for m in instanced)),
+        },
+        "materials": {"count": len(scene.materials), "emissive": emissive},
+        "lights": {
+            "count": len(scene.lights),
+            "by_kind": by_kind,
+            "items": [{"path": L.path, "kind": L.kind, "radiance": _vec(L.radiance), "direct": L.direct,
+                       "linked_meshes": int(np.sum(L.light_link)) if L.light_link is not None else len(mesh_paths)}
+                      for L in scene.lights],
+        },
+        "light_sets": [{"path": s.path, "name": s.name, "dynamic": bool(s.dynamic),
+                        "members": [lights[i] for i in s.lights], "default_weight": _vec(s.default_weight)}
+                       for s in scene.light_sets],
+        "doors": [{"path": d.path, "name": d.name, "leaf_meshes": [mesh_paths[i] for i in d.leaf_meshes],
+                   "opening_min": _vec(d.opening_min), "opening_max": _vec(d.opening_max),
+                   "default_opening": float(d.default_opening)} for d in scene.doors],
+        "probe_volumes": [{"path": p.path, "kind": p.kind, "bounds_min": _vec(p.bounds_min),
+                           "bounds_max": _vec(p.bounds_max),
+                           "targets": [mesh_paths[i] for i in p.target_meshes],
+                           "spacing": float(p.spacing) if p.kind == "local" else None}
+                          for p in scene.probe_volumes],
+        "bounds": {"min": _vec(scene.bounds_min), "max": _vec(scene.bounds_max)},
+        "texels_per_unit": tpu,
+        "lightmap_texels": float(texels),
+        "diagnostics": [{"severity": d.severity, "prim": d.prim, "message": d.message} for d in scene.diagnostics],
+        "input_hash": scene.input_hash,
+    }
+
+
+def format_describe(d: dict) -> str:
+    """Human-readable table of a ``describe_scene`` dictionary."""
+    out = []
+    row = lambda k, v: out.append(f"  {k:<22} {v}")  # noqa: E731
+    out.append(f"stage {d['stage']}")
+    row("metersPerUnit / upAxis", f"{d['meters_per_unit']:g} / {d['up_axis']}")
+    m = d["meshes"]
+    rec = ", ".join(f"{k} {v}" for k, v in sorted(m["by_receive"].items())) or "-"
+    row("meshes", f"{m['count']} ({rec})")
+    row("triangles", f"{d['triangles']:,} ({d['unique_triangles']:,} unique)")
+    inst = d["instancing"]
+    row("instancing", f"{inst['prototypes']} prototypes, {inst['prototype_meshes']} meshes, "
+                      f"{inst['instances']} placements")
+    row("materials", f"{d['materials']['count']} ({len(d['materials']['emissive'])} emissive)")
+    row("lightmap texels", f"{d['lightmap_texels']:,.0f} at {d['texels_per_unit']:g} texels/unit")
+    lo, hi = d["bounds"]["min"], d["bounds"]["max"]
+    row("bounds", f"({lo[0]:g}, {lo[1]:g}, {lo[2]:g}) - ({hi[0]:g}, {hi[1]:g}, {hi[2]:g})")
+    out.append(f"lights ({d['lights']['count']})")
+    for L in d["lights"]["items"]:
+        r = L["radiance"]
+        out.append(f"  {L['kind']:<9} {L['path']:<40} L=({r[0]:.4g}, {r[1]:.4g}, {r[2]:.4g}) {L['direct']}")
+    out.append(f"light sets ({len(d['light_sets'])})")
+    for s in d["light_sets"]:
+        out.append(f"  {s['path']:<40} {'dynamic' if s['dynamic'] else 'static'}: "
+                   f"{', '.join(s['members']) or '(no lights)'}")
+    out.append(f"doors ({len(d['doors'])})")
+    for dr in d["doors"]:
+        out.append(f"  {dr['path']:<40} leaf: {', '.join(dr['leaf_meshes']) or '-'}")
+    out.append(f"probe volumes ({len(d['probe_volumes'])})")
+    for p in d["probe_volumes"]:
+        out.append(f"  {p['kind']:<7} {p['path']:<40} targets: {len(p['targets'])}")
+    out.append(f"diagnostics ({len(d['diagnostics'])})")
+    for g in d["diagnostics"]:
+        out.append(f"  {g['severity']}: <{g['prim']}> {g['message']}")
+    return "\n".join(out)
