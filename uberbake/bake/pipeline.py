@@ -168,19 +168,13 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
         rays += d.rays
     progress("direct", 1, 1)
 
-    E_stored0 = E_baked + transport.emission_E
-    E_source0 = E_stored0 + E_rt
-    if sky is not None:
-        if dome_runtime:
-            E_source0 = E_source0 + transport.sky_E
-        else:
-            E_stored0 = E_stored0 + transport.sky_E
-            E_source0 = E_source0 + transport.sky_E
-
+    # solve_bounces adds the transport's own sources (emission and sky hits) to
+    # bounce 0; run-time lights' direct light bounces but is not stored.
+    not_stored = E_rt + (transport.sky_E if dome_runtime else 0.0)
     progress("bounces", 0, 1)
-    res = solve_bounces(transport, texels.albedo, E_source0, max_bounces=settings.max_bounces,
+    res = solve_bounces(transport, texels.albedo, E_baked + E_rt, max_bounces=settings.max_bounces,
                         tolerance=settings.bounce_tolerance)
-    E = res.E_total - (E_source0 - E_stored0)
+    E = res.E_total - not_stored
     sh = project_sh(transport, res.L_out, sh_baked)
     if sky is not None and dome_runtime:
         sh = sh - transport.sky_SH

@@ -716,7 +716,7 @@ class _Reader:
         base = dict(points=points, triangles=tri.astype(np.int32), face_of_triangle=face.astype(np.int32),
                     normals=normals.astype(np.float32, copy=False), uv_sets=uv_sets, material=tri_mat.astype(np.int32),
                     receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv, casts_shadows=casts,
-                    dropped_faces=dropped)
+                    dropped_faces=dropped, corner_fv=corner.astype(np.int32), n_face_vertices=int(n_corners))
         mats = np.stack([m for m, _ in placements]) if placements else np.zeros((0, 4, 4))
         neg = np.linalg.det(mats[:, :3, :3]) < 0 if len(mats) else np.zeros(0, bool)
         groups = []
@@ -728,6 +728,7 @@ class _Reader:
             if flip:
                 sw = [0, 2, 1]
                 d["triangles"] = d["triangles"][:, sw]
+                d["corner_fv"] = d["corner_fv"][:, sw]
                 d["normals"] = d["normals"][:, sw]
                 d["uv_sets"] = {n: u[:, sw] for n, u in uv_sets.items()}
             d["instances"] = mats[sel]
@@ -915,6 +916,28 @@ class _Reader:
 # ----------------------------------------------------------------------------- read_stage
 
 
+def _asset_path(stage, instance_path: str, proto_mesh_path: str, proto_root: str) -> str | None:
+    """Path of a prototype mesh inside the asset its instance references (or payloads).
+
+    That is where an asset pipeline authors the mesh's lightmap UVs: the
+    strongest reference/payload arc of the instance root gives the asset's prim.
+    """
+    from pxr import Pcp, Usd
+
+    inst = stage.GetPrimAtPath(instance_path)
+    if not inst:
+        return None
+    rel = proto_mesh_path[len(proto_root):]
+    try:
+        arcs = Usd.PrimCompositionQuery(inst).GetCompositionArcs()
+    except Exception:  # pragma: no cover - depends on USD build
+        return None
+    for arc in arcs:
+        if arc.GetArcType() in (Pcp.ArcTypeReference, Pcp.ArcTypePayload):
+            return str(arc.GetTargetNode().path) + rel
+    return None
+
+
 def _resolve_time(stage, time_code):
     from pxr import Usd
 
@@ -1039,6 +1062,8 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
                 proxies = tuple(_reroot(str(prim.GetPath()), pkey, ip) for ip in ipaths)
                 path = proxies[0]
             g["instance_paths"] = ipaths
+            if pkey is not None:
+                g["asset_path"] = _asset_path(stage, ipaths[0], str(prim.GetPath()), pkey)
             mesh_records.append(sc.MeshData(path=path, prototype=pkey, **g))
             mesh_paths.append(proxies)
             if str(prim.GetPath()) in rd.mesh_light_prims:

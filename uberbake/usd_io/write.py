@@ -37,6 +37,9 @@ def _atomic_export(layer, path: str) -> None:
     ext = os.path.splitext(path)[1]
     fd, tmp = tempfile.mkstemp(prefix=".uberbake-", suffix=ext, dir=folder)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         if not layer.Export(tmp):
             raise OSError(f"USD could not write {tmp}")
