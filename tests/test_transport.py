@@ -1,0 +1,391 @@
+"""Series-expansion transport (uberbake.bake.transport): closed forms on hand-made boxes.
+
+The box scenes, atlases and texels are built here directly (no unwrap/texel code):
+an axis-aligned unit cube with inward-facing faces, each an R x R grid of quads
+(2 triangles each), each face its own R x R region of one atlas page with empty
+padding around it, and one texel per quad at its centre.
+
+Run the throughput benchmark with ``python tests/test_transport.py [R] [n_rays]``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from uberbake.bake.receivers import Atlas, Texels
+from uberbake.bake.transport import (TexelLookup, build_transport, project_sh, solve_bounces)
+from uberbake.encode.sh import eval_irradiance
+from uberbake.raytrace import RayTracer
+from uberbake.scene import BakeScene, Material, MeshData, StageSettings
+
+# (origin, a, b) with a x b pointing into the cube: floor, ceiling, x=0, x=1, y=0, y=1
+FACES = (
+    ((0, 0, 0), (1, 0, 0), (0, 1, 0)),
+    ((0, 0, 1), (0, 1, 0), (1, 0, 0)),
+    ((0, 0, 0), (0, 1, 0), (0, 0, 1)),
+    ((1, 0, 0), (0, 0, 1), (0, 1, 0)),
+    ((0, 0, 0), (0, 0, 1), (1, 0, 0)),
+    ((0, 1, 0), (1, 0, 0), (0, 0, 1)),
+)
+CEILING = 1
+
+
+def make_box(R: int = 8, *, albedo=0.5, emissive=1.0, missing=(), pad: int = 2, sub: int = 1):
+    """(scene, atlas, texels) for the inward-facing unit cube, faces in ``missing`` left out.
+
+    Each face has R x R texels; its geometry is an (R*sub) x (R*sub) grid of quads.
+    """
+    faces = [f for i, f in enumerate(FACES) if i not in missing]
+    cell = R + 2 * pad
+    W, H = 3 * cell, 2 * cell
+    tris, uvpx, t_pos, t_n, t_tri, t_x, t_y = [], [], [], [], [], [], []
+    index_map = np.full((H, W), -1, np.int32)
+    G = R * sub
+    i, j = np.meshgrid(np.arange(G), np.arange(G), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    ti, tj = [a.ravel() for a in np.meshgrid(np.arange(R), np.arange(R), indexing="ij")]
+    for f, (o, a, b) in enumerate(faces):
+        o, a, b = (np.asarray(v, np.float64) for v in (o, a, b))
+        n = np.cross(a, b)
+        ox, oy = (f % 3) * cell + pad, (f // 3) * cell + pad
+
+        def world(s, t):
+            return o + np.outer(s / G, a) + np.outer(t / G, b)
+
+        def pix(s, t):
+            return np.stack([ox + s / sub, oy + t / sub], axis=1).astype(np.float32)
+
+        p00, p10, p11, p01 = world(i, j), world(i + 1, j), world(i + 1, j + 1), world(i, j + 1)
+        q00, q10, q11, q01 = pix(i, j), pix(i + 1, j), pix(i + 1, j + 1), pix(i, j + 1)
+        base = sum(len(t) for t in tris)
+        tris.append(np.stack([np.stack([p00, p10, p11], 1), np.stack([p00, p11, p01], 1)], 1).reshape(-1, 3, 3))
+        uvpx.append(np.stack([np.stack([q00, q10, q11], 1), np.stack([q00, q11, q01], 1)], 1).reshape(-1, 3, 2))
+        k0 = sum(len(x) for x in t_pos)
+        t_pos.append(world((ti + 0.5) * sub, (tj + 0.5) * sub))
+        t_n.append(np.broadcast_to(n, (R * R, 3)))
+        t_tri.append(base + 2 * ((ti * sub + sub // 2) * G + tj * sub + sub // 2))
+        t_x.append(ox + ti)
+        t_y.append(oy + tj)
+        index_map[oy + tj, ox + ti] = k0 + np.arange(R * R)
+    tv = np.concatenate(tris)
+    T = tv.shape[0]
+    uv = np.concatenate(uvpx)
+    nt = sum(len(x) for x in t_pos)
+    mesh = MeshData(path="/Box", points=tv.reshape(-1, 3), triangles=np.arange(3 * T, dtype=np.int32).reshape(-1, 3),
+                    face_of_triangle=np.arange(T, dtype=np.int32) // 2,
+                    normals=np.zeros((T, 3, 3), np.float32), uv_sets={}, material=np.zeros(T, np.int32),
+                    instances=np.eye(4)[None], instance_paths=("",))
+    mat = Material(path="/M", diffuse=np.full(3, albedo, np.float32), emissive=np.full(3, emissive, np.float32))
+    scene = BakeScene(stage_path="", layer_identifiers=(), meters_per_unit=1.0, up_axis="Z", time_code=0.0,
+                      meshes=(mesh,), materials=(mat,), lights=(), light_sets=(), doors=(), probe_volumes=(),
+                      settings=StageSettings(), tri_vertices=tv, tri_mesh=np.zeros(T, np.int32),
+                      tri_local=np.arange(T, dtype=np.int32), tri_instance=np.zeros(T, np.int32),
+                      tri_material=np.zeros(T, np.int32), bounds_min=np.zeros(3), bounds_max=np.ones(3))
+    sz = np.array([W, H], np.float32)
+    mesh_uv = np.stack([uv[..., 0] / sz[0], 1.0 - uv[..., 1] / sz[1]], -1).astype(np.float32)
+    atlas = Atlas(page_sizes=np.array([[W, H]], np.int32), mesh_uv=(mesh_uv,), mesh_uv_authored=(False,),
+                  placement_page=np.zeros(1, np.int32), placement_scale_offset=np.array([[1, 1, 0, 0]], np.float32),
+                  placement_mesh=np.zeros(1, np.int32), placement_instance=np.zeros(1, np.int32),
+                  tri_page=np.zeros(T, np.int32), tri_uv_px=uv, texels_per_unit=float(R),
+                  utilisation=np.array([len(faces) * R * R / (W * H)]))
+    normal = np.concatenate(t_n).astype(np.float32)
+    tangent = np.zeros_like(normal)
+    texels = Texels(page=np.zeros(nt, np.int32), x=np.concatenate(t_x).astype(np.int32),
+                    y=np.concatenate(t_y).astype(np.int32), position=np.concatenate(t_pos),
+                    normal=normal, geo_normal=normal.copy(), tangent=tangent, bitangent=tangent.copy(),
+                    tri=np.concatenate(t_tri).astype(np.int64),
+                    bary=np.tile(np.array([0.5, 0.0, 0.5], np.float32), (nt, 1)),
+                    albedo=np.full((nt, 3), albedo, np.float32), emission=np.full((nt, 3), emissive, np.float32),
+                    valid=np.ones(nt, bool), coverage=np.ones(nt, np.float32), index_maps=(index_map,))
+    return scene, atlas, texels
+
+
+def bake(scene, atlas, texels, n_rays, seed=0, **kw):
+    tracer = RayTracer(scene.tri_vertices, diagonal=scene.diagonal)
+    return build_transport(tracer, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
+                           n_rays=n_rays, rng=np.random.default_rng(seed), **kw)
+
+
+@pytest.fixture(scope="module")
+def furnace():
+    scene, atlas, texels = make_box(8, albedo=0.5, emissive=1.0)
+    return scene, atlas, texels, bake(scene, atlas, texels, 256)
+
+
+# -- furnace -------------------------------------------------------------------------------
+def test_furnace_converged(furnace):
+    scene, atlas, texels, tr = furnace
+    rho, Le = 0.5, 1.0
+    assert tr.E.shape == (texels.n, texels.n) and tr.E.dtype == np.float32
+    assert tr.hit_fraction == 1.0
+    assert tr.stats["back_face"] == 0 and tr.stats["lost"] == 0 and tr.stats["unmapped"] == 0
+    # every hit maps to texels with weights summing to 1: row sums of E equal the emission term
+    np.testing.assert_allclose(np.asarray(tr.E.sum(1)).ravel(), tr.emission_E[:, 0], rtol=1e-4)
+    res = solve_bounces(tr, texels.albedo, np.zeros((texels.n, 3)), max_bounces=40, tolerance=1e-7)
+    want = np.pi * Le / (1 - rho)
+    assert np.isfinite(res.E_total).all()
+    assert abs(res.E_total.mean() / want - 1) < 0.01
+    # per receiver: within 6 sigma of the per-receiver MC noise of the emission term
+    sd = tr.emission_E[:, 0].std() / np.pi
+    assert np.abs(res.E_total / want - 1).max() < 6 * sd + 0.01
+    assert res.bounces_done < 40
+    np.testing.assert_allclose(res.L_out, texels.albedo / np.pi * res.E_total, rtol=1e-6)
+
+
+@pytest.mark.parametrize("K", [0, 1, 2, 4])
+def test_furnace_truncated(furnace, K):
+    scene, atlas, texels, tr = furnace
+    rho, Le = 0.5, 1.0
+    res = solve_bounces(tr, texels.albedo, np.zeros((texels.n, 3)), max_bounces=K, tolerance=0.0)
+    assert res.bounces_done == K and len(res.per_bounce_energy) == K + 1
+    want = np.pi * Le * (1 - rho ** (K + 1)) / (1 - rho)
+    # the mean over n receivers has relative noise ~ sd/sqrt(n); allow 6 sigma
+    tol = 6 * (tr.emission_E[:, 0].std() / np.pi) / np.sqrt(texels.n) + 1e-4
+    assert abs(res.E_total.mean() / want - 1) < tol
+    # each bounce carries rho times the previous one's energy
+    e = np.array(res.per_bounce_energy)
+    if K:
+        np.testing.assert_allclose(e[1:] / e[:-1], rho, rtol=0.01)
+
+
+def test_tolerance_stops_early(furnace):
+    scene, atlas, texels, tr = furnace
+    res = solve_bounces(tr, texels.albedo, np.zeros((texels.n, 3)), max_bounces=100, tolerance=1e-2)
+    # bounce k / total so far ~ 0.5^k / 2: drops below 1e-2 at k = 6
+    assert 5 <= res.bounces_done <= 7
+
+
+def test_furnace_sh(furnace):
+    scene, atlas, texels, tr = furnace
+    res = solve_bounces(tr, texels.albedo, np.zeros((texels.n, 3)), max_bounces=40, tolerance=1e-7)
+    sh = project_sh(tr, res.L_out, None)
+    assert sh.shape == (texels.n, 4, 3) and np.isfinite(sh).all()
+    L = 1.0 / (1 - 0.5)                      # incident radiance everywhere
+    n = texels.normal.astype(np.float64)
+    # hemisphere of constant L: L00 = L*Y00*2pi = L sqrt(pi); L1 = 0.488603*pi*L along n, 0 across
+    l1 = sh[:, [3, 1, 2], 0]                 # (x, y, z) order
+    l1n = (l1 * n).sum(1)
+    l1t = l1 - l1n[:, None] * n
+    assert abs(sh[:, 0, 0].mean() / (L * np.sqrt(np.pi)) - 1) < 0.01
+    assert abs(l1n.mean() / (0.488603 * np.pi * L) - 1) < 0.01
+    assert np.abs(l1t).mean() < 0.05 * 0.488603 * np.pi * L
+    # L1 irradiance along the normal = E (each half of pi L comes from one band)
+    E_sh = eval_irradiance(sh, n)
+    assert abs(E_sh.mean() / res.E_total.mean() - 1) < 0.01
+    assert np.abs(E_sh / res.E_total - 1).max() < 0.1
+
+
+# -- open box under a constant sky ------------------------------------------------------------
+def _lambert_polygon(p, n, verts):
+    """Irradiance factor E/L of a polygon (fully above the horizon) seen from p with normal n."""
+    v = verts - p
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    w = np.roll(v, -1, axis=0)
+    theta = np.arccos(np.clip((v * w).sum(1), -1, 1))
+    g = np.cross(v, w)
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    return abs(0.5 * (theta * (g @ n)).sum())
+
+
+def test_open_box_sky_view_factor():
+    scene, atlas, texels = make_box(6, albedo=0.0, emissive=0.0, missing=(CEILING,))
+    sky_rgb = np.array([1.0, 2.0, 0.5])
+    pts = np.array([[0.5, 0.5, 0.0], [0.2, 0.7, 0.0], [0.9, 0.1, 0.0]])
+    nrm = np.tile([0.0, 0.0, 1.0], (3, 1))
+    tracer = RayTracer(scene.tri_vertices, diagonal=scene.diagonal)
+    N = 1 << 17
+    tr = build_transport(tracer, scene, atlas, texels, pts, nrm, nrm, n_rays=N, rng=np.random.default_rng(3),
+                         sky=lambda d: np.broadcast_to(sky_rgb, d.shape))
+    opening = np.array([[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], np.float64)
+    for i, p in enumerate(pts):
+        want = _lambert_polygon(p, nrm[i], opening) * sky_rgb
+        # per-ray X = escape * cos/pdf has E[X^2] <= max(cos/pdf) E[X] = (pi/0.875) E[X]
+        sigma = np.sqrt(np.pi / 0.875 * want / N)
+        np.testing.assert_allclose(tr.sky_E[i], want, atol=5 * sigma.max())
+    assert tr.E.shape == (3, texels.n)
+    assert 0.0 < tr.hit_fraction < 1.0
+    assert np.all(tr.emission_E == 0)
+
+
+# -- bookkeeping rules ---------------------------------------------------------------------------
+def test_back_face_hits_reflect_nothing():
+    scene, atlas, texels = make_box(4)
+    tracer = RayTracer(scene.tri_vertices, diagonal=scene.diagonal)
+    p = np.array([[0.5, 0.5, -0.5]])
+    n = np.array([[0.0, 0.0, 1.0]])
+    tr = build_transport(tracer, scene, atlas, texels, p, n, n, n_rays=512, rng=np.random.default_rng(1))
+    assert tr.stats["back_face"] == tr.stats["hits"] > 0
+    assert tr.E.nnz == 0 and np.all(tr.emission_E == 0)
+
+
+def test_unlightmapped_hits_emit_but_do_not_reflect():
+    scene, atlas, texels = make_box(4)
+    tr = bake(scene, atlas, texels, 64, seed=5)
+    tri_page = atlas.tri_page.copy()
+    ceiling_tris = np.arange(2 * 16, 4 * 16)
+    tri_page[ceiling_tris] = -1
+    tr2 = bake(scene, dataclasses.replace(atlas, tri_page=tri_page), texels, 64, seed=5)
+    np.testing.assert_array_equal(tr2.emission_E, tr.emission_E)
+    assert tr2.stats["unmapped"] > 0
+    ceiling_texels = np.arange(16, 32)
+    assert tr2.E[:, ceiling_texels].nnz == 0 and tr.E[:, ceiling_texels].nnz > 0
+    assert np.all(np.asarray(tr2.E.sum(1)).ravel() <= np.asarray(tr.E.sum(1)).ravel() + 1e-6)
+
+
+def test_determinism_and_chunk_independence():
+    scene, atlas, texels = make_box(6)
+    a = bake(scene, atlas, texels, 32, seed=11, chunk_receivers=256)
+    b = bake(scene, atlas, texels, 32, seed=11, chunk_receivers=100000)
+    c = bake(scene, atlas, texels, 32, seed=12)
+    for ma, mb in zip((a.E,) + a.SH, (b.E,) + b.SH):
+        np.testing.assert_array_equal(ma.indptr, mb.indptr)
+        np.testing.assert_array_equal(ma.indices, mb.indices)
+        np.testing.assert_array_equal(ma.data, mb.data)
+    np.testing.assert_array_equal(a.emission_E, b.emission_E)
+    np.testing.assert_array_equal(a.emission_SH, b.emission_SH)
+    assert (a.E != c.E).nnz > 0
+    np.testing.assert_array_equal(a.B.data, b.B.data)
+    np.testing.assert_array_equal(a.ray_w, b.ray_w)
+    assert a.nbytes == a.B.data.nbytes + a.B.indices.nbytes + a.B.indptr.nbytes + a.ray_w.nbytes + \
+        a.emission_E.nbytes * 2 + a.emission_SH.nbytes * 2
+
+
+def test_sampler_matches_sampling_module():
+    from uberbake.bake.transport import _gather_dirs
+    from uberbake.sampling import gather_directions
+    nrm = np.random.default_rng(0).normal(size=(50, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    d0, p0 = gather_directions(nrm, 64, np.random.default_rng(4))
+    d1, c1, p1 = _gather_dirs(nrm, 64, np.random.default_rng(4), 0.75)
+    np.testing.assert_allclose(d1, d0, atol=2e-6)
+    np.testing.assert_allclose(p1, p0, rtol=1e-5)
+    np.testing.assert_allclose(c1, (d0 * nrm[:, None]).sum(-1), atol=2e-6)
+
+
+def test_apply_matches_materialised_matrices(furnace):
+    scene, atlas, texels, tr = furnace
+    L = np.random.default_rng(2).random((texels.n, 3))
+    got = tr.apply(L)
+    np.testing.assert_allclose(got[:, 0], tr.E @ L, rtol=1e-4, atol=1e-6)
+    for c in range(4):
+        np.testing.assert_allclose(got[:, 1 + c], tr.SH[c] @ L, rtol=1e-4, atol=1e-5)
+
+
+def test_sh_order_2_shapes(furnace):
+    scene, atlas, texels, _ = furnace
+    tr = bake(scene, atlas, texels, 16, sh_order=2)
+    assert len(tr.SH) == 9 and tr.emission_SH.shape == (texels.n, 9, 3)
+    sh = project_sh(tr, np.zeros((texels.n, 3)), np.ones((texels.n, 9, 3)))
+    assert sh.shape == (texels.n, 9, 3)
+
+
+# -- bilinear footprint ----------------------------------------------------------------------------
+def _quad_tris(R, face, i, j):
+    q = face * R * R + i * R + j       # quad index in make_box's ordering (ij meshgrid, ravelled)
+    return 2 * q, 2 * q + 1
+
+
+def test_footprint_at_texel_centre_and_corner():
+    R = 4
+    scene, atlas, texels = make_box(R)
+    lk = TexelLookup(atlas, texels)
+    t0, _ = _quad_tris(R, 0, 1, 2)
+    # quad centre = 0.5 p00 + 0.5 p11 on the first triangle (p00, p10, p11): u = 0, v = 0.5
+    cols, w, status = lk.footprint(np.array([t0]), np.array([0.0]), np.array([0.5]))
+    want = 1 * R + 2
+    k = np.argmax(w[0])
+    assert status[0] == 0 and cols[0, k] == want and abs(w[0, k] - 1) < 1e-5
+    assert abs(w[0].sum() - 1) < 1e-6
+    # corner p11 of quad (1, 2) is the first triangle's corner 2 (v = 1): four texels, 0.25 each
+    cols, w, status = lk.footprint(np.array([t0]), np.array([0.0]), np.array([1.0]))
+    got = dict(zip(cols[0].tolist(), w[0].tolist()))
+    want4 = {1 * R + 2, 2 * R + 2, 1 * R + 3, 2 * R + 3}
+    assert set(got) == want4 and np.allclose(list(got.values()), 0.25)
+    # at the chart's outer corner p00 of quad (0, 0): only texel 0 remains, weight 1
+    t00, _ = _quad_tris(R, 0, 0, 0)
+    cols, w, status = lk.footprint(np.array([t00]), np.array([0.0]), np.array([0.0]))
+    assert status[0] == 0 and set(cols[0].tolist()) == {0, -1}
+    assert w[0][cols[0] == 0].item() == pytest.approx(1.0) and np.all(w[0][cols[0] == -1] == 0)
+
+
+def test_footprint_rescue_and_lost():
+    R = 4
+    scene, atlas, texels = make_box(R)
+    t0, _ = _quad_tris(R, 0, 1, 1)
+    m = texels.index_maps[0].copy()
+    x, y = texels.x[1 * R + 1], texels.y[1 * R + 1]
+    # the hit at the corner shared by texels (1,1),(2,1),(1,2),(2,2): empty all four -> nearest survivor
+    m[y:y + 2, x:x + 2] = -1
+    lk = TexelLookup(atlas, dataclasses.replace(texels, index_maps=(m,)))
+    cols, w, status = lk.footprint(np.array([t0]), np.array([0.0]), np.array([1.0]))
+    assert status[0] == 1 and w[0, 0] == 1.0 and cols[0, 0] >= 0
+    # no texel within the search radius -> lost
+    lk0 = TexelLookup(atlas, dataclasses.replace(texels, index_maps=(np.full_like(m, -1),)))
+    cols, w, status = lk0.footprint(np.array([t0]), np.array([0.0]), np.array([1.0]))
+    assert status[0] == 2 and np.all(cols == -1) and np.all(w == 0)
+    # invalid (buried) texels are treated as empty
+    valid = texels.valid.copy()
+    valid[[R + 1, 2 * R + 1, R + 2, 2 * R + 2]] = False
+    lk1 = TexelLookup(atlas, dataclasses.replace(texels, valid=valid))
+    cols, w, status = lk1.footprint(np.array([t0]), np.array([0.0]), np.array([1.0]))
+    assert status[0] == 1 and valid[cols[0, 0]]
+
+
+# -- throughput -------------------------------------------------------------------------------------
+class _RecordingTracer:
+    """Forwards to a RayTracer and keeps every batch of rays it was asked to trace."""
+
+    def __init__(self, tracer):
+        self._t = tracer
+        self.batches = []
+
+    def offset(self, p, n):
+        return self._t.offset(p, n)
+
+    def intersect(self, o, d, tfar=None):
+        self.batches.append((np.array(o), np.array(d)))
+        return self._t.intersect(o, d, tfar)
+
+
+def measure(R=48, n_rays=256, sub=1, seed=0):
+    """Build a transport and re-trace exactly the same rays with the raw tracer."""
+    scene, atlas, texels = make_box(R, sub=sub)
+    tracer = RayTracer(scene.tri_vertices, diagonal=scene.diagonal)
+    tracer.intersect(np.full((4, 3), 0.5), np.eye(3)[[0, 1, 2, 2]])    # Embree builds its BVH lazily
+    rec = _RecordingTracer(tracer)
+    tr = build_transport(rec, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
+                         n_rays=n_rays, rng=np.random.default_rng(seed))
+    t = time.perf_counter()
+    for o, d in rec.batches:
+        tracer.intersect(o, d)
+    raw = time.perf_counter() - t
+    t = time.perf_counter()
+    res = solve_bounces(tr, texels.albedo, np.zeros((texels.n, 3)), max_bounces=4, tolerance=0.0)
+    t_bounces = time.perf_counter() - t
+    t = time.perf_counter()
+    project_sh(tr, res.L_out)
+    t_sh = time.perf_counter() - t
+    return dict(n_texels=texels.n, n_triangles=scene.n_triangles, rays=tr.rays_traced, raw_s=raw,
+                raw_rays_per_s=tr.rays_traced / raw, bake_rays_per_s=tr.rays_traced / tr.stats["t_total"],
+                ratio=raw / tr.stats["t_total"], bytes_per_ray=tr.bytes_per_ray,
+                **{k: v for k, v in tr.stats.items() if k[:2] == "t_"},
+                t_4_bounces=t_bounces, t_project_sh=t_sh)
+
+
+@pytest.mark.slow
+def test_throughput_against_raw_tracer():
+    # Regression guard, not the target: the brief asks for >= 0.8 of raw Embree
+    # throughput; this numpy build reaches ~0.4-0.6 (docs/transport.md).
+    m = measure(R=32, n_rays=128)
+    assert m["ratio"] >= 0.3, m
+    assert m["bytes_per_ray"] < 64, m
+
+
+if __name__ == "__main__":
+    args = [int(a) for a in sys.argv[1:]]
+    for k, v in measure(*args).items():
+        print(f"{k:>16}: {v:.4g}" if isinstance(v, float) else f"{k:>16}: {v}")

@@ -1,0 +1,630 @@
+"""Series-expansion light transport: gather rays traced once, bounces as sparse products.
+
+DESIGN.md section 4. Every receiver (a lightmap texel, later a probe) shoots
+``n_rays`` gather rays once, and what each ray hit is recorded:
+
+* a hit on a lightmapped, front-facing triangle -> the (up to) 4 texels that
+  bilinear filtering of the atlas reads at the hit's atlas pixel coordinate,
+  with their bilinear weights;
+* the hit surface's **emission** (material ``emissive``, looked up exactly at the
+  hit triangle, not through texels) -> a dense per-receiver term;
+* a ray that escapes -> ``sky(dir)`` -> another dense per-receiver term.
+
+The operator is stored **factored**, ``T_c = R_c B``:
+
+* ``B`` (n_recv * n_rays, n_texels + 1) csr float32, exactly 4 entries per ray:
+  the bilinear taps (column ``n_texels`` is a zero "no tap" column, so rays that
+  miss or hit something unlit need no compaction);
+* ``R_c`` block-diagonal per-ray weights ``ray_w`` (n_recv, 1 + n_coeffs, n_rays)
+  float32: channel 0 is ``cos(theta)/pdf/N`` (irradiance along the receiver
+  normal), channel 1 + c is ``Y_c(dir)/pdf/N`` (incident-radiance SH, world
+  directions, coefficient order of ``uberbake.encode.sh``).
+
+``R_c B L`` is one sparse product ``B @ L`` (shared by every channel) and a
+batched (n_rays x 3) matmul per receiver. Building it costs no sort or merge, so
+the bake runs close to raw ray throughput; the explicit (n_recv, n_texels)
+matrices ``Transport.E`` / ``Transport.SH`` are materialised on first use
+(duplicates merged by scipy) for code that wants them.
+
+With ``L_out`` the outgoing (reflected) radiance of each texel (Lambertian:
+albedo/pi * irradiance), the irradiance along receiver normals is ``E @ L_out``
+and bounce k+1 is ``E @ (albedo/pi * bounce_k)``: sparse products, not a new
+trace, and every light set reuses the same operator.
+
+Rules (counted in ``Transport.stats``):
+
+* rays below the receiver's *geometric* horizon (possible when the shading
+  normal tilts away from it) are not traced and contribute nothing
+  (``below_horizon``);
+* a hit on the back of a triangle (dot(dir, ng) > 0) reflects and emits nothing:
+  every surface is one-sided for now (the bake scene carries no doubleSided flag),
+  and a back-face hit means the ray leaked inside geometry (``back_face``);
+* a hit on a triangle that is not lightmapped (``atlas.tri_page == -1``: meshes
+  with receive = none/localGrid/globalGrid) reflects nothing; its emission still
+  counts (``unmapped``);
+* bilinear taps on empty atlas pixels (index -1) or on invalid (buried) texels are
+  dropped and the remaining weights renormalised; when none remain the nearest
+  non-empty texel within ``search_radius`` pixels takes weight 1 (``rescued``),
+  otherwise the hit reflects nothing (``lost``).
+
+Determinism: the caller's ``rng`` is asked for one 63-bit root seed; receivers
+are grouped into fixed blocks of ``RNG_BLOCK`` receivers and block b draws its
+directions from ``SeedSequence(root, spawn_key=(b,))``. Results are therefore
+bit-identical for a given seed whatever ``chunk_receivers`` is, and any block
+range can be baked as an independent task.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+from uberbake.encode.sh import n_coeffs, sh_basis
+from uberbake.sampling import frame_from_normal, stratified_2d
+
+RNG_BLOCK = 256          # receivers per random stream
+_GATHER_RAYS = 1 << 20   # rays per block when applying the operator (bounds transient memory)
+_CHUNK_RAYS = 1 << 18     # default rays per traced batch
+_FOOTPRINT_BLOCK = 1 << 16  # hits mapped per piece (temporaries stay in cache)
+
+__all__ = ["Transport", "BounceResult", "TexelLookup", "build_transport", "solve_bounces",
+           "project_sh", "RNG_BLOCK"]
+
+
+def _noop(*_a, **_k):
+    pass
+
+
+# -- results ---------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Transport:
+    """The gather rays of every receiver, as a factored sparse operator over the texels.
+
+    B : csr_matrix (n_recv * n_rays, n_texels + 1) float32, 4 entries per ray (ray
+        j of receiver i is row i * n_rays + j): bilinear taps of what the ray hit;
+        the last column is the zero "no tap" column.
+    ray_w : (n_recv, 1 + n_coeffs, n_rays) float32 per-ray weights: [cos/pdf/N,
+        Y_0/pdf/N, Y_1/pdf/N, ...].
+    emission_E : (n_recv, 3) float64 irradiance from the emission of the hit surfaces.
+    emission_SH : (n_recv, n_coeffs, 3) float64 the same as radiance SH.
+    sky_E, sky_SH : the same for escaping rays (zeros when sky is None).
+    n_rays : gather rays per receiver (before the horizon cull).
+    rays_traced : rays actually traced.
+    hit_fraction : fraction of traced rays that hit a triangle (front or back).
+    sh_order : 1 (4 coefficients) or 2 (9).
+    stats : dict of counts (traced, hits, escaped, back_face, unmapped, rescued,
+        lost, below_horizon) and timings in seconds (t_sample, t_trace, t_map,
+        t_assemble, t_total).
+
+    Derived: ``E`` (n_recv, n_texels) csr float32 with ``(E @ L_out)[i]`` the
+    irradiance along receiver i's normal; ``SH`` tuple of n_coeffs such csr with
+    ``(SH[c] @ L_out)[i]`` coefficient c of its incident-radiance SH (materialised
+    and cached on first access; ``apply`` does the same without them).
+    """
+
+    B: sp.csr_matrix
+    ray_w: np.ndarray
+    emission_E: np.ndarray
+    emission_SH: np.ndarray
+    sky_E: np.ndarray
+    sky_SH: np.ndarray
+    n_rays: int
+    rays_traced: int
+    hit_fraction: float
+    sh_order: int = 1
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n_receivers(self) -> int:
+        return int(self.ray_w.shape[0])
+
+    @property
+    def n_texels(self) -> int:
+        return int(self.B.shape[1]) - 1
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.ray_w.shape[1])
+
+    def apply(self, L_out: np.ndarray, channels=None) -> np.ndarray:
+        """Gather texel radiance through the rays: (n_recv, n_sel, 3) float64.
+
+        L_out : (n_texels, 3) float outgoing radiance of the texels.
+        channels : None (all: 0 = irradiance E, 1 + c = SH coefficient c), an int
+            or a slice of channels.
+        """
+        L = np.zeros((self.n_texels + 1, 3), np.float32)
+        L[:-1] = np.asarray(L_out, np.float64).reshape(-1, 3)
+        sel = slice(None) if channels is None else (slice(channels, channels + 1)
+                                                    if isinstance(channels, (int, np.integer)) else channels)
+        w = self.ray_w[:, sel, :]
+        out = np.empty((self.n_receivers, w.shape[1], 3))
+        N = self.n_rays
+        step = max(1, _GATHER_RAYS // N)
+        for r0 in range(0, self.n_receivers, step):
+            r1 = min(self.n_receivers, r0 + step)
+            Lr = self._rows(r0 * N, r1 * N) @ L                       # (rays, 3) float32
+            out[r0:r1] = np.matmul(w[r0:r1], Lr.reshape(r1 - r0, N, 3))
+        return out
+
+    def _rows(self, a: int, b: int) -> sp.csr_matrix:
+        """Rows a..b of B as a csr view (no copy of its arrays)."""
+        B = self.B
+        p = B.indptr[a:b + 1]
+        return sp.csr_matrix((B.data[p[0]:p[-1]], B.indices[p[0]:p[-1]], p - p[0]),
+                             shape=(b - a, B.shape[1]), copy=False)
+
+    def _materialise(self, ch: int) -> sp.csr_matrix:
+        n, N = self.n_receivers, self.n_rays
+        R = sp.csr_matrix((np.ascontiguousarray(self.ray_w[:, ch, :]).ravel(),
+                           np.arange(n * N, dtype=np.int64), np.arange(0, n * N + 1, N, dtype=np.int64)),
+                          shape=(n, n * N))
+        M = (R @ self.B).tocsr()[:, :self.n_texels].astype(np.float32)
+        M.sum_duplicates()
+        return M
+
+    @cached_property
+    def E(self) -> sp.csr_matrix:
+        return self._materialise(0)
+
+    @cached_property
+    def SH(self) -> tuple:
+        return tuple(self._materialise(c) for c in range(1, self.n_channels))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the operator (B and ray_w) and the dense per-receiver terms."""
+        B = self.B
+        total = B.data.nbytes + B.indices.nbytes + B.indptr.nbytes + self.ray_w.nbytes
+        for a in (self.emission_E, self.emission_SH, self.sky_E, self.sky_SH):
+            total += a.nbytes
+        return int(total)
+
+    @property
+    def bytes_per_ray(self) -> float:
+        return self.nbytes / max(self.n_receivers * self.n_rays, 1)
+
+
+@dataclass(frozen=True)
+class BounceResult:
+    """Output of :func:`solve_bounces`.
+
+    E_total : (n_recv, 3) float64 irradiance along the normal, direct + all bounces.
+    per_bounce_energy : [sum of E0, sum of bounce 1, ...] (sum over receivers and channels).
+    bounces_done : indirect bounces computed.
+    L_out : (n_texels, 3) float64 total outgoing *reflected* radiance of the texels
+        (albedo/pi * E_total for texel receivers; the given texel_L_out for probes).
+    """
+
+    E_total: np.ndarray
+    per_bounce_energy: list
+    bounces_done: int
+    L_out: np.ndarray
+
+
+# -- hit -> texel mapping ------------------------------------------------------------------
+class TexelLookup:
+    """Maps ray hits (triangle, barycentrics) to their bilinear footprint in the atlas.
+
+    atlas : receivers.Atlas (uses ``tri_page``, ``tri_uv_px``).
+    texels : receivers.Texels (uses ``index_maps`` and ``valid``; invalid texels
+        are treated as empty pixels).
+    search_radius : pixels searched for the nearest non-empty texel when all four
+        bilinear taps are empty.
+
+    Every page is stored with a one-pixel border of empty pixels, so the four
+    taps need no bounds test; per triangle one float row (corner 0 - 0.5, edge
+    vectors, page size) and one int row (flat offset, padded stride) are gathered.
+    """
+
+    def __init__(self, atlas, texels, *, search_radius: int = 2):
+        valid = np.asarray(texels.valid, dtype=bool)
+        parts, offs, strides, sizes = [], [], [], []
+        off = 0
+        for m in texels.index_maps:
+            m = np.asarray(m, dtype=np.int64)
+            h, w = m.shape
+            pm = np.full((h + 2, w + 2), -1, np.int64)
+            pm[1:-1, 1:-1] = m
+            parts.append(pm.ravel())
+            offs.append(off)
+            strides.append(w + 2)
+            sizes.append((w, h))
+            off += pm.size
+        dummy = off                       # a 2x2 block of empty pixels for unmapped hits
+        parts.append(np.full(4, -1, np.int64))
+        flat = np.concatenate(parts)
+        ok = flat >= 0
+        ok[ok] = valid[flat[ok]]
+        self._flat = np.where(ok, flat, -1).astype(np.int32)
+        self._idx_dtype = np.int32 if flat.size < 2**31 - 8 else np.int64
+        tri_page = np.asarray(atlas.tri_page, dtype=np.int64)
+        uv = np.asarray(atlas.tri_uv_px, dtype=np.float32).reshape(-1, 3, 2)
+        T = tri_page.shape[0]
+        ftab = np.zeros((T + 1, 8), np.float32)
+        itab = np.zeros((T + 1, 2), np.int64)
+        itab[:, 0] = dummy
+        itab[:, 1] = 2
+        mapped = tri_page >= 0
+        if mapped.any():
+            pg = tri_page[mapped]
+            c = uv[mapped]
+            ftab[:T][mapped, 0:2] = c[:, 0] - 0.5
+            ftab[:T][mapped, 2:4] = c[:, 1] - c[:, 0]
+            ftab[:T][mapped, 4:6] = c[:, 2] - c[:, 0]
+            sz = np.asarray(sizes, np.float32)[pg]
+            ftab[:T][mapped, 6:8] = sz - 0.5
+            itab[:T][mapped, 0] = np.asarray(offs, np.int64)[pg]
+            itab[:T][mapped, 1] = np.asarray(strides, np.int64)[pg]
+        ftab[T, 6:8] = -0.5
+        ftab[:T][~mapped, 6:8] = -0.5     # clamps every unmapped hit onto the dummy block
+        self._ftab = ftab
+        self._fcols = tuple(np.ascontiguousarray(ftab[:, k]) for k in range(8))
+        self._off = itab[:, 0].astype(self._idx_dtype)
+        self._stride = itab[:, 1].astype(self._idx_dtype)
+        self._mapped = np.append(mapped, False)
+        self._page_off = np.asarray(offs + [dummy], np.int64)
+        self._page_h = np.asarray([h for _, h in sizes] + [0], np.int64)
+        self.n_triangles = T
+        self.search_radius = int(search_radius)
+        self.n_texels = int(texels.n)
+
+    def pixel_coords(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(m, 2) float32 atlas pixel coordinates of hits on lightmapped triangles."""
+        f = self._ftab[np.asarray(tri, np.int64)]
+        u = np.asarray(u, np.float32)[:, None]
+        v = np.asarray(v, np.float32)[:, None]
+        return f[:, 0:2] + 0.5 + u * f[:, 2:4] + v * f[:, 4:6]
+
+    def footprint(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray):
+        """Bilinear texel footprint of hits.
+
+        tri : (m,) int global triangle index, -1 = no surface (miss, back face).
+        u, v : (m,) float barycentrics of corners 1 and 2.
+        Returns cols (m, 4) int32 texel indices (-1 = no tap), w (m, 4) float32
+        weights summing to 1 over the taps (0 where none), status (m,) int8:
+        0 bilinear, 1 rescued by the nearest-texel search, 2 lost (no texel near),
+        3 no lightmapped surface (tri == -1 or tri_page == -1).
+        """
+        tri = np.asarray(tri, dtype=np.int64)
+        u = np.asarray(u, np.float32)
+        v = np.asarray(v, np.float32)
+        m = tri.shape[0]
+        cols = np.empty((m, 4), np.int32)
+        w = np.empty((m, 4), np.float32)
+        status = np.empty(m, np.int8)
+        for a in range(0, m, _FOOTPRINT_BLOCK):      # cache-sized pieces
+            b = min(m, a + _FOOTPRINT_BLOCK)
+            self._footprint(tri[a:b], u[a:b], v[a:b], cols[a:b], w[a:b], status[a:b])
+        return cols, w, status
+
+    def _footprint(self, tri, u, v, cols, w, status):
+        ts = np.where(tri >= 0, tri, self.n_triangles)
+        ax, ay, e1x, e1y, e2x, e2y, wmax, hmax = (np.take(c, ts) for c in self._fcols)
+        off = np.take(self._off, ts)
+        stride = np.take(self._stride, ts)
+        gx = np.clip(ax + u * e1x + v * e2x, -0.5, wmax)
+        gy = np.clip(ay + u * e1y + v * e2y, -0.5, hmax)
+        x0 = np.floor(gx)
+        y0 = np.floor(gy)
+        fx = gx - x0
+        fy = gy - y0
+        idx = off + (y0.astype(self._idx_dtype) + 1) * stride + (x0.astype(self._idx_dtype) + 1)
+        flat = self._flat
+        cols[:, 0] = np.take(flat, idx)
+        cols[:, 1] = np.take(flat, idx + 1)
+        idx += stride
+        cols[:, 2] = np.take(flat, idx)
+        cols[:, 3] = np.take(flat, idx + 1)
+        gx1 = 1.0 - fx
+        gy1 = 1.0 - fy
+        w[:, 0] = gx1 * gy1
+        w[:, 1] = fx * gy1
+        w[:, 2] = gx1 * fy
+        w[:, 3] = fx * fy
+        w[cols < 0] = 0.0
+        s = w.sum(1)
+        good = s > 1e-12
+        w /= np.where(good, s, 1.0)[:, None]
+        cols[w <= 0.0] = -1
+        mapped = np.take(self._mapped, ts)
+        status[:] = np.where(mapped, np.where(good, 0, 2), 3)
+        bad = np.flatnonzero(mapped & ~good)
+        if bad.size and self.search_radius > 0:
+            c, found = self._nearest(off[bad], stride[bad], gx[bad] + 0.5, gy[bad] + 0.5)
+            cols[bad, 0] = np.where(found, c, -1)
+            w[bad, 0] = np.where(found, 1.0, 0.0)
+            status[bad] = np.where(found, 1, 2)
+
+    def _nearest(self, off, stride, px, py):
+        r = self.search_radius
+        d = np.arange(-r, r + 1)
+        dx, dy = [a.ravel() for a in np.meshgrid(d, d)]
+        xi = np.floor(px).astype(np.int64)[:, None] + dx[None, :]
+        yi = np.floor(py).astype(np.int64)[:, None] + dy[None, :]
+        page = np.searchsorted(self._page_off, off, side="right") - 1
+        width = (stride - 2).astype(np.int64)[:, None]
+        height = self._page_h[page][:, None]
+        inside = (xi >= 0) & (yi >= 0) & (xi < width) & (yi < height)
+        idx = off.astype(np.int64)[:, None] + (yi + 1) * stride[:, None] + (xi + 1)
+        c = np.where(inside, self._flat[np.where(inside, idx, 0)], -1)
+        d2 = (xi + 0.5 - px[:, None]) ** 2 + (yi + 0.5 - py[:, None]) ** 2
+        d2 = np.where(c >= 0, d2, np.inf)
+        j = np.argmin(d2, axis=1)
+        rows = np.arange(c.shape[0])
+        return c[rows, j], np.isfinite(d2[rows, j])
+
+
+# -- sampling ------------------------------------------------------------------------------
+def _gather_dirs(normals: np.ndarray, k: int, rng: np.random.Generator, cosine_fraction: float):
+    """Same distribution and uniforms as ``sampling.gather_directions``, in float32.
+
+    Returns dirs (n, k, 3) float32 world, cos (n, k) float32 against the normal,
+    pdf (n, k) float32 = f cos/pi + (1-f)/(2 pi).
+    TODO(lead): fold into sampling.py (its mixture_hemisphere evaluates both lobes in
+    float64 for every sample, ~5x slower); test_transport checks they agree.
+    """
+    n = normals.shape[0]
+    u = stratified_2d(n, k, rng)
+    f = float(np.clip(cosine_fraction, 0.0, 1.0))
+    u0 = u[..., 0]
+    pick = u0 < f
+    ua = np.where(pick, u0 / max(f, 1e-300), (u0 - f) / max(1.0 - f, 1e-300))
+    ua = np.minimum(ua, np.nextafter(1.0, 0.0)).astype(np.float32)
+    z = np.where(pick, np.sqrt(1.0 - ua), ua)
+    r = np.where(pick, np.sqrt(ua), np.sqrt(np.maximum(0.0, 1.0 - ua * ua)))
+    phi = (2.0 * np.pi * u[..., 1]).astype(np.float32)
+    x = r * np.cos(phi)
+    y = r * np.sin(phi)
+    t, b = frame_from_normal(normals)
+    t, b, nn = (a.astype(np.float32) for a in (t, b, np.asarray(normals, np.float64)))
+    d = np.empty((n, k, 3), np.float32)
+    for c in range(3):
+        d[..., c] = x * t[:, None, c] + y * b[:, None, c] + z * nn[:, None, c]
+    pdf = np.float32(f / np.pi) * z + np.float32((1.0 - f) / (2.0 * np.pi))
+    return d, z, pdf
+
+
+# -- the bake --------------------------------------------------------------------------------
+def _tri_emission(scene) -> np.ndarray:
+    """(T + 1, 3) float32 emitted radiance of each flat triangle's material (0 for -1; row T = 0)."""
+    mats = scene.materials
+    table = np.zeros((len(mats) + 1, 3), np.float32)
+    for i, m in enumerate(mats):
+        table[i] = np.asarray(m.emissive, np.float32).reshape(3)
+    idx = np.asarray(scene.tri_material, np.int64)
+    out = table[np.where(idx >= 0, idx, len(mats))]
+    return np.vstack([out, np.zeros((1, 3), np.float32)])
+
+
+def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_normal, receivers_geo_normal=None,
+                    *, n_rays: int, rng: np.random.Generator, sky=None, chunk_receivers: int | None = None,
+                    sh_order: int = 1, cosine_fraction: float = 0.75, progress=None) -> Transport:
+    """Trace every receiver's gather rays once and record them as a sparse operator.
+
+    Parameters
+    ----------
+    tracer : raytrace.RayTracer over ``scene.tri_vertices`` (global triangle ids).
+    scene : BakeScene (``tri_material`` / ``materials`` give the hit emission).
+    atlas, texels : receivers.Atlas / receivers.Texels (the operator's columns).
+    receivers_pos : (n, 3) float world positions.
+    receivers_normal : (n, 3) float unit normals; rays sample the hemisphere around
+        them and E is the irradiance along them.
+    receivers_geo_normal : (n, 3) float unit geometric normals (ray offset and horizon
+        cull), or None to use ``receivers_normal``. A zero row disables both (probes).
+    n_rays : int gather rays per receiver.
+    rng : np.random.Generator; one integer is drawn from it (see module docstring).
+    sky : callable ``sky(dirs (m, 3) float32) -> (m, 3)`` radiance of escaping rays,
+        or None (black).
+    chunk_receivers : receivers traced per batch (rounded up to a multiple of
+        RNG_BLOCK); None = about 2**18 rays per batch, which keeps temporaries
+        near the caches (8192 x 256 rays is ~1.5x slower). Peak transient memory
+        is about 250 bytes * chunk * n_rays on top of the operator.
+    sh_order : 1 (L1, 4 coefficients) or 2 (L2, 9).
+    cosine_fraction : cosine share of the defensive sampling mixture.
+    progress : optional ``progress(stage, done, total)`` callback, stage "transport".
+
+    Returns
+    -------
+    Transport
+    """
+    progress = progress or _noop
+    t_start = time.perf_counter()
+    pos = np.asarray(receivers_pos, dtype=np.float64).reshape(-1, 3)
+    nrm = np.asarray(receivers_normal, dtype=np.float64).reshape(-1, 3)
+    gnm = nrm if receivers_geo_normal is None else np.asarray(receivers_geo_normal, np.float64).reshape(-1, 3)
+    n = pos.shape[0]
+    N = int(n_rays)
+    if N <= 0:
+        raise ValueError("n_rays must be positive")
+    if sh_order not in (1, 2):
+        raise ValueError("sh_order must be 1 or 2")
+    nc = n_coeffs(sh_order)
+    C = 1 + nc
+    n_tex = int(texels.n)
+    lookup = TexelLookup(atlas, texels)
+    emis = _tri_emission(scene)
+    emissive_any = bool(emis.any())
+    T = lookup.n_triangles
+    root = int(rng.integers(0, 2**63 - 1))
+    if chunk_receivers is None:
+        chunk_receivers = max(1, _CHUNK_RAYS // N)
+    chunk = max(RNG_BLOCK, -(-int(chunk_receivers) // RNG_BLOCK) * RNG_BLOCK)
+    # receivers whose shading normal leaves the geometric hemisphere need the horizon test
+    no_geo = ~(np.abs(gnm).sum(1) > 0)
+    tilted = ~no_geo & ((nrm * gnm).sum(1) < 1.0 - 1e-6)
+
+    n_all = n * N
+    big = n_all * 4 >= 2**31
+    taps = np.empty((n_all, 4), np.int64 if big else np.int32)
+    tap_w = np.empty((n_all, 4), np.float32)
+    ray_w = np.empty((n, C, N), np.float32)
+    emission_E = np.zeros((n, 3))
+    emission_SH = np.zeros((n, nc, 3))
+    sky_E = np.zeros((n, 3))
+    sky_SH = np.zeros((n, nc, 3))
+    st = dict(traced=0, hits=0, escaped=0, back_face=0, unmapped=0, rescued=0, lost=0, below_horizon=0,
+              t_sample=0.0, t_trace=0.0, t_map=0.0, t_assemble=0.0)
+    progress("transport", 0, n)
+    for s0 in range(0, n, chunk):
+        s1 = min(n, s0 + chunk)
+        nr = s1 - s0
+        t0 = time.perf_counter()
+        dirs = np.empty((nr, N, 3), np.float32)
+        cos = np.empty((nr, N), np.float32)
+        pdf = np.empty((nr, N), np.float32)
+        for b0 in range(s0, s1, RNG_BLOCK):
+            b1 = min(s1, b0 + RNG_BLOCK)
+            brng = np.random.default_rng(np.random.SeedSequence(root, spawn_key=(b0 // RNG_BLOCK,)))
+            dirs[b0 - s0:b1 - s0], cos[b0 - s0:b1 - s0], pdf[b0 - s0:b1 - s0] = \
+                _gather_dirs(nrm[b0:b1], N, brng, cosine_fraction)
+        inv = np.float32(1.0 / N) / pdf
+        tfar = None
+        above = None
+        if tilted[s0:s1].any():
+            g32 = gnm[s0:s1].astype(np.float32)
+            above = (np.einsum("rkj,rj->rk", dirs, g32) > 0) | ~tilted[s0:s1, None]
+            inv = np.where(above, inv, np.float32(0.0))
+            tfar = np.where(above.ravel(), np.float32(np.finfo(np.float32).max / 4), np.float32(0.0))
+        w = ray_w[s0:s1]
+        np.multiply(cos, inv, out=w[:, 0])
+        if sh_order == 1:
+            w[:, 1] = np.float32(0.282095) * inv
+            y1 = np.float32(0.488603) * inv
+            np.multiply(dirs[..., 1], y1, out=w[:, 2])
+            np.multiply(dirs[..., 2], y1, out=w[:, 3])
+            np.multiply(dirs[..., 0], y1, out=w[:, 4])
+        else:
+            w[:, 1:] = np.moveaxis(sh_basis(dirs, sh_order), -1, 1) * inv[:, None, :]
+        org = np.repeat(tracer.offset(pos[s0:s1], gnm[s0:s1]).astype(np.float32), N, axis=0)
+        dflat = dirs.reshape(-1, 3)
+        t1 = time.perf_counter()
+        hits = tracer.intersect(org, dflat, tfar)
+        t2 = time.perf_counter()
+        del org
+
+        tri = hits.tri
+        hit = tri >= 0
+        front = hit & (np.einsum("rj,rj->r", dflat, hits.ng) < 0)
+        n_traced = nr * N if above is None else int(above.sum())
+        n_hit = int(hit.sum())
+        n_front = int(front.sum())
+        st["traced"] += n_traced
+        st["hits"] += n_hit
+        st["escaped"] += n_traced - n_hit
+        st["back_face"] += n_hit - n_front
+        st["below_horizon"] += nr * N - n_traced
+        tri_s = np.where(front, tri, -1)
+        c4, w4, status = lookup.footprint(tri_s, hits.u, hits.v)
+        if n_front:
+            st["unmapped"] += int(((status == 3) & front).sum())
+            st["rescued"] += int((status == 1).sum())
+            st["lost"] += int((status == 2).sum())
+        a, b = s0 * N, s1 * N
+        taps[a:b] = np.where(c4 >= 0, c4, n_tex)
+        tap_w[a:b] = w4
+        del c4, w4, status
+        # dense terms: emission at front hits, sky at misses
+        if emissive_any and n_front:
+            Le = emis[np.where(front, tri, T)].reshape(nr, N, 3)
+            res = np.matmul(w, Le)
+            emission_E[s0:s1] = res[:, 0]
+            emission_SH[s0:s1] = res[:, 1:]
+        if sky is not None:
+            miss = ~hit if above is None else (~hit & above.ravel())
+            mi = np.flatnonzero(miss)
+            if mi.size:
+                Ls = np.zeros((nr * N, 3), np.float32)
+                Ls[mi] = np.asarray(sky(dflat[mi]), np.float32).reshape(-1, 3)
+                res = np.matmul(w, Ls.reshape(nr, N, 3))
+                sky_E[s0:s1] = res[:, 0]
+                sky_SH[s0:s1] = res[:, 1:]
+        t3 = time.perf_counter()
+        st["t_sample"] += t1 - t0
+        st["t_trace"] += t2 - t1
+        st["t_map"] += t3 - t2
+        progress("transport", s1, n)
+
+    t4 = time.perf_counter()
+    idx_dtype = np.int64 if big else np.int32
+    B = sp.csr_matrix((tap_w.reshape(-1), taps.reshape(-1), np.arange(0, 4 * n_all + 1, 4, dtype=idx_dtype)),
+                      shape=(n_all, n_tex + 1), copy=False)
+    st["t_assemble"] += time.perf_counter() - t4
+    st["t_total"] = time.perf_counter() - t_start
+    for arr in (emission_E, emission_SH, sky_E, sky_SH, ray_w):
+        np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    hit_fraction = st["hits"] / max(st["traced"], 1)
+    return Transport(B=B, ray_w=ray_w, emission_E=emission_E, emission_SH=emission_SH, sky_E=sky_E,
+                     sky_SH=sky_SH, n_rays=N, rays_traced=int(st["traced"]), hit_fraction=float(hit_fraction),
+                     sh_order=sh_order, stats=st)
+
+
+# -- bounces and SH --------------------------------------------------------------------------
+def solve_bounces(transport: Transport, albedo, direct_E, *, max_bounces: int, tolerance: float,
+                  receiver_is_texel: bool = True, texel_L_out=None) -> BounceResult:
+    """Sum the bounces of the series expansion with sparse products.
+
+    albedo : (n_texels, 3) float diffuse albedo of the texels (ignored for probes).
+    direct_E : (n_recv, 3) float irradiance from the lights sampled directly (shadow
+        rays); bounce 0 is ``E0 = direct_E + emission_E + sky_E``.
+    max_bounces : K indirect bounces at most after E0 (bounce k+1 = E @ (albedo/pi * bounce k)).
+    tolerance : stop after a bounce whose energy is below ``tolerance`` * energy so far.
+    receiver_is_texel : True when the receivers are the texels (square operator).
+        False for probes: then ``texel_L_out`` (n_texels, 3), the texels' total
+        reflected radiance from their own solve, is gathered once:
+        E_total = E0 + E @ texel_L_out (bounces_done = 1).
+    """
+    E0 = np.asarray(direct_E, np.float64).reshape(-1, 3) + transport.emission_E + transport.sky_E
+    E0 = np.nan_to_num(E0, nan=0.0, posinf=0.0, neginf=0.0)
+    energy = [float(E0.sum())]
+    if not receiver_is_texel:
+        if texel_L_out is None:
+            raise ValueError("probes need texel_L_out (the texels' reflected radiance)")
+        Lt = np.asarray(texel_L_out, np.float64).reshape(-1, 3)
+        ind = transport.apply(Lt, 0)[:, 0]
+        energy.append(float(ind.sum()))
+        return BounceResult(E_total=E0 + ind, per_bounce_energy=energy, bounces_done=1, L_out=Lt)
+    if transport.n_receivers != transport.n_texels:
+        raise ValueError("receiver_is_texel=True needs one receiver per texel")
+    rho_pi = np.asarray(albedo, np.float64).reshape(-1, 3) / np.pi
+    total = E0.copy()
+    bounce = E0
+    done = 0
+    so_far = energy[0]
+    for _ in range(int(max_bounces)):
+        if so_far == 0.0:
+            break
+        bounce = np.nan_to_num(transport.apply(rho_pi * bounce, 0)[:, 0], nan=0.0, posinf=0.0, neginf=0.0)
+        done += 1
+        e = float(bounce.sum())
+        energy.append(e)
+        total += bounce
+        if abs(e) <= tolerance * abs(so_far):
+            break
+        so_far += e
+    return BounceResult(E_total=total, per_bounce_energy=energy, bounces_done=done, L_out=rho_pi * total)
+
+
+def project_sh(transport: Transport, L_out, direct_sh=None) -> np.ndarray:
+    """Incident-radiance SH of every receiver: direct + emission + sky + reflected.
+
+    L_out : (n_texels, 3) float outgoing reflected radiance (BounceResult.L_out).
+    direct_sh : (n_recv, nc', 3) float radiance SH of the directly sampled lights, or
+        None. If nc' exceeds the transport's coefficients the extra ones pass through
+        unchanged (direct only); if smaller, it is added to the first nc'.
+    Returns (n_recv, max(nc, nc'), 3) float64.
+    """
+    nc = transport.n_channels - 1
+    out = transport.emission_SH + transport.sky_SH + transport.apply(L_out, slice(1, None))
+    if direct_sh is not None:
+        d = np.asarray(direct_sh, np.float64)
+        if d.shape[1] > nc:
+            full = d.copy()
+            full[:, :nc] += out
+            out = full
+        else:
+            out[:, :d.shape[1]] += d
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
