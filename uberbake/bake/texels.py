@@ -135,7 +135,11 @@ def footprint_candidates(tri_page: np.ndarray, tri_uv_px: np.ndarray, page_sizes
         p = _closest_point(q, c, inside)
         dist = np.where(inside, 0.0, np.linalg.norm(p - c, axis=1))
         bary = _barycentrics(q, p)
-        bary = np.where(inside[:, None], bary, (1 - SNAP_NUDGE) * bary + SNAP_NUDGE / 3)
+        # Receivers on (or snapped to) a triangle edge are pulled slightly inside:
+        # an edge shared with a perpendicular wall lies on that wall's plane, and
+        # gather rays starting there would register t=0 back-face hits on it.
+        on_edge = ~inside | (bary.min(1) < SNAP_NUDGE / 3)
+        bary = np.where(on_edge[:, None], (1 - SNAP_NUDGE) * bary + SNAP_NUDGE / 3, bary)
         bary = np.clip(bary, 0.0, 1.0)
         bary /= bary.sum(1, keepdims=True)
         out["tri"].append(tris[j].astype(np.int64))

@@ -48,7 +48,11 @@ def load_bake(bake_path: str) -> BakeData:
     if not os.path.exists(bake_path):
         raise StageOpenError("bake layer does not exist", file=bake_path)
     try:
-        layer = Sdf.Layer.FindOrOpen(bake_path)
+        layer = Sdf.Layer.Find(bake_path)
+        if layer is not None:   # a layer cached by this process may be older than the file
+            layer.Reload(force=True)
+        else:
+            layer = Sdf.Layer.FindOrOpen(bake_path)
     except Exception as e:  # pxr raises Tf.ErrorException
         raise StageOpenError(f"cannot open bake layer: {str(e).strip().splitlines()[-1]}", file=bake_path)
     if layer is None:
