@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from scene_builders import box, grid, make_mesh, material, quad, rotate_z, scale, scene_from_meshes, translate
-from uberbake.bake.texels import dilate, rasterize_texels
+from uberbake.bake.texels import SNAP_NUDGE, dilate, rasterize_texels
 from uberbake.bake.unwrap import build_atlas
 from uberbake.raytrace import RayTracer
 from uberbake.settings import BakeSettings
@@ -114,7 +114,11 @@ def test_partly_covered_texels_snap_to_their_triangle(baked):
     assert partial.sum() > 50 and (tx.coverage > 0).all() and (tx.coverage <= 1).all()
     assert d.max() <= np.sqrt(0.5) + 1e-4                               # within the pixel square
     full = tx.coverage == 1
-    assert (d[full] < 1e-3).all()                                       # fully covered: the centre
+    # fully covered: the centre, unless the centre lies on a triangle edge, which
+    # is pulled inside by SNAP_NUDGE (a sub-texel move, see rasterize_texels)
+    on_edge = tx.bary.min(1) < 2 * SNAP_NUDGE / 3 + 1e-6   # (1-v) b + v/3 for b < v/3
+    assert (d[full & ~on_edge] < 1e-3).all()
+    assert (d[full] < 0.05).all()
 
 
 def test_determinism():
