@@ -117,7 +117,7 @@ def cmd_bake(args) -> int:
         quality=args.quality, samples=args.samples, bounces=args.bounces, seed=args.seed,
         texels_per_metre=args.texelsPerUnit, encoding=args.encoding, lit=args.lit,
         strict=args.strict, load_payloads=not args.no_payloads, progress=progress,
-        light_sets=not args.no_light_sets,
+        memory_budget_gib=args.memory_budget,
     )
     times = progress.finish()
     if not args.quiet:
@@ -199,8 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--encoding", choices=["ahd", "sh"], default=None, help="lightmap encoding (default: ahd)")
     sp.add_argument("--lit", action="store_true",
                     help="also write OUT's sibling *_lit.usda that sublayers [bake, stage]")
-    sp.add_argument("--no-light-sets", action="store_true",
-                    help="bake dynamic light sets and doors into the base instead of separately")
+    sp.add_argument("--memory-budget", type=float, default=None, metavar="GIB",
+                    help="refuse bakes whose estimated peak memory exceeds this (default: 16 GiB)")
     sp.add_argument("-q", "--quiet", action="store_true", help="no progress or summary on stderr")
     sp.set_defaults(func=cmd_bake)
 

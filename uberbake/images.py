@@ -6,9 +6,9 @@
   `uberbake.encode.sh.sh_channel_names`).
 * **Half-range policy.** ``half=True`` (the default) writes 16-bit half
   floats *only if that loses nothing that matters*: no value may exceed
-  half's largest finite value (65504), and the total absolute change of the
-  image under the half round trip must stay within ``half_tolerance``
-  (default 1e-3) of the image's total absolute value (half's own rounding is
+  half's largest finite value (65504), and the total absolute change of
+  each channel under the half round trip must stay within ``half_tolerance``
+  (default 1e-3) of that channel's total absolute value (half's own rounding is
   at most 2^-11 = 4.9e-4 relative per value, so ordinary images always
   pass). Otherwise the whole image is written as 32-bit float: energy is
   never clipped or flushed silently, and every EXR reader sees true values
@@ -54,29 +54,33 @@ def choose_pixel_type(arrays, half_tolerance: float = 1e-3) -> tuple[str, str, f
     ----------
     arrays : iterable of (H, W) float arrays
     half_tolerance : float
-        Largest allowed ``sum |v - half(v)| / sum |v|``.
+        Largest allowed ``sum |v - half(v)| / sum |v|`` of any one channel.
 
     Returns
     -------
     (dtype, reason, rel_error) : ``('half' | 'float', text, float)``
     """
-    total = 0.0
-    err = 0.0
+    # Checked per channel: a lightmap's unit direction channels would otherwise
+    # hide irradiance channels whose tiny values half floats flush to zero.
     vmax = 0.0
+    rel = 0.0
     for a in arrays:
         a64 = np.asarray(a, dtype=np.float64)
         if a64.size == 0:
             continue
-        vmax = max(vmax, float(np.max(np.abs(a64))))
-        total += float(np.sum(np.abs(a64)))
-        if vmax <= HALF_MAX:
+        amax = float(np.max(np.abs(a64)))
+        vmax = max(vmax, amax)
+        if vmax > HALF_MAX:
+            break
+        total = float(np.sum(np.abs(a64)))
+        if total > 0:
             with np.errstate(over="ignore"):
-                err += float(np.sum(np.abs(a64 - a64.astype(np.float16).astype(np.float64))))
+                err = float(np.sum(np.abs(a64 - a64.astype(np.float16).astype(np.float64))))
+            rel = max(rel, err / total)
     if vmax > HALF_MAX:
         return "float", f"max |value| {vmax:.6g} exceeds half range {HALF_MAX:g}", float("inf")
-    rel = err / total if total > 0 else 0.0
     if rel > half_tolerance:
-        return "float", (f"half would change the image's total |value| by {rel:.3g} "
+        return "float", (f"half would change a channel's total |value| by {rel:.3g} "
                          f"(> {half_tolerance:g}); values too small for half"), rel
     return "half", "fits half", rel
 

@@ -21,10 +21,16 @@ from uberbake.bake.result import BakeReport, LightmapPages, finite_or_raise
 from uberbake.errors import BakeInputError, OutputError
 from uberbake.settings import BakeSettings, resolve_settings
 
-# Bytes the sparse transport operator costs per gather ray (4 bilinear taps,
-# an int32 column and 5 float32 values each), plus per-texel arrays.
-BYTES_PER_RAY = 4 * (4 + 5 * 4)
+# Bytes the factored transport operator costs per gather ray: 4 bilinear taps
+# (int32 column + float32 weight), one CSR row pointer, and 1 + (order+1)^2
+# float32 estimator weights (docs/transport.md); plus per-texel arrays and a
+# fixed allowance for the per-chunk temporaries (~250 B x 2^18 rays).
 BYTES_PER_TEXEL = 600
+TRANSIENT_BYTES = 256 << 20
+
+
+def bytes_per_ray(sh_order: int = 1) -> int:
+    return 4 * (4 + 4) + 4 + 4 * (1 + (sh_order + 1) ** 2)
 
 
 def _noop(*_a, **_k):
@@ -33,7 +39,8 @@ def _noop(*_a, **_k):
 
 def estimate_memory(n_texels: int, settings: BakeSettings) -> int:
     """Peak bytes the lightmap bake needs for ``n_texels`` (operator + per-texel arrays)."""
-    return int(n_texels) * (settings.gather_samples * BYTES_PER_RAY + BYTES_PER_TEXEL)
+    return (int(n_texels) * (settings.gather_samples * bytes_per_ray(settings.sh_order) + BYTES_PER_TEXEL)
+            + TRANSIENT_BYTES)
 
 
 def check_output(out_path: str, scene) -> None:
@@ -55,7 +62,7 @@ def check_output(out_path: str, scene) -> None:
 
 def bake_stage(stage_path: str, out_path: str, *, quality=None, samples=None, bounces=None, seed=None,
                texels_per_metre=None, encoding=None, lit=False, strict=False, load_payloads=True,
-               progress=None, light_sets=True, settings: BakeSettings | None = None) -> BakeReport:
+               progress=None, memory_budget_gib=None, settings: BakeSettings | None = None) -> BakeReport:
     """Bake ``stage_path`` and write the bake layer ``out_path`` (+ EXR pages next to it).
 
     Options left None come from the stage's UberBakeSettings, then the preset.
@@ -68,9 +75,18 @@ def bake_stage(stage_path: str, out_path: str, *, quality=None, samples=None, bo
     scene = read_stage(stage_path, load_payloads=load_payloads, strict=strict)
     progress("read", 1, 1)
     check_output(out_path, scene)
+    for name, v in (("--samples", samples), ("--bounces", bounces)):
+        if v is not None and v < 0:
+            raise BakeInputError(f"{name} must be >= 0, got {v}")
+    if texels_per_metre is not None and not texels_per_metre > 0:
+        raise BakeInputError(f"--texelsPerUnit must be > 0, got {texels_per_metre}")
+    if samples == 0:
+        raise BakeInputError("--samples must be at least 1")
     if settings is None:
         settings = resolve_settings(scene.settings, quality, gather_samples=samples, max_bounces=bounces,
-                                    seed=seed, texels_per_metre=texels_per_metre, encoding=encoding)
+                                    seed=seed, texels_per_metre=texels_per_metre, encoding=encoding,
+                                    memory_budget_bytes=None if memory_budget_gib is None
+                                    else int(memory_budget_gib * 2**30))
     result = bake_scene(scene, settings, progress=progress)
 
     from uberbake.usd_io.write import write_bake
@@ -147,7 +163,8 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     dome_runtime = bool(domes) and all(scene.lights[i].direct != "baked" for i in domes)
 
     transport = build_transport(tracer, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
-                                n_rays=settings.gather_samples, rng=gather_rng, sky=sky, progress=progress)
+                                n_rays=settings.gather_samples, rng=gather_rng, sky=sky,
+                                sh_order=settings.sh_order, progress=progress)
 
     shadow_tracers = _shadow_tracers(scene, tracer, baked + runtime)
     progress("direct", 0, 1)
