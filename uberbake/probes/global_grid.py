@@ -1,0 +1,448 @@
+"""Global light grid (GLG): a tetrahedral grid of SH probes over a probe volume.
+
+Structure and rules (docs/probes.md has the full story and the measured figures):
+
+* **Placement.** An adaptive octree over the volume bounds: cells start at
+  ``max_spacing`` and split while they are within their half-diagonal plus one
+  finest cell of the scene's surfaces (distance from the cell centre to a k-d tree
+  of area-uniform surface samples), down to a finest size in
+  ``[min_spacing, 2 min_spacing)``. Probes are the corners of the leaf cells
+  (deduplicated on the finest integer lattice), jittered by 2% of the finest
+  size so that no four probes are co-spherical, and clipped to the bounds.
+* **Probes in solid geometry** are found with `push_out_of_geometry` (a probe
+  whose random rays hit back faces more than a quarter of the time is inside)
+  and moved just past the nearest back face, or dropped when still inside or
+  when the move lands on top of another probe.
+* **Tetrahedralisation.** ``scipy.spatial.Delaunay`` over the probe positions
+  (``method='delaunay'``, the default). ``method='tetwild'`` uses pytetwild's
+  geometry-conforming background mesh (vertices = probes) clipped to the
+  volume; it was measured and rejected as default (uniform edge length, probes
+  on surfaces; see docs/probes.md).
+* **Visibility against leaking.** Each tet carries a barycentric lattice of
+  ``K = C(level + 3, 3)`` sample points (`sample_lattice`); ``face_visibility[t, i]``
+  is a uint64 bit mask over those samples: bit k set iff probe ``tets[t, i]``
+  sees sample k (one shadow ray each). Probe i's view into the tet goes
+  through the face opposite it, hence the name. A query uses the mask of its
+  nearest sample (restricted to samples in front of the query's normal when
+  one is given), drops the probes that do not see it and renormalises the
+  weights (unmodified weights when every probe is dropped).
+
+Evaluation returns irradiance ``E(n) = max(0, sum_lm A_l L_lm Y_lm(n))`` of the
+interpolated radiance SH (`uberbake.encode.sh.irradiance_at`), so it is
+consistent with lightmaps and local grids.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..encode.sh import irradiance_at, project_samples
+from ..sampling import stratified_2d, uniform_sphere
+from .tetra import TetLocator, tet_neighbors
+
+__all__ = ["GlobalGrid", "build_global_grid", "compute_face_visibility", "sample_lattice", "sample_surface",
+           "push_out_of_geometry", "gather_probes", "octree_probe_points"]
+
+#: Rays per probe of the inside test, and the back-face fraction above which a probe is inside.
+INSIDE_RAYS = 32
+BACKFACE_FRACTION = 0.25
+_RAY_CHUNK = 1 << 20
+
+
+# -- shared placement helpers (also used by local_grid) --------------------------------------
+def sample_surface(tri_vertices: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) float64 points uniform by area over triangles (T, 3, 3); empty if no area."""
+    tv = np.asarray(tri_vertices, np.float64).reshape(-1, 3, 3)
+    if tv.shape[0] == 0 or n <= 0:
+        return np.zeros((0, 3), np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]), axis=1)
+    total = area.sum()
+    if not total > 0:
+        return np.zeros((0, 3), np.float64)
+    tri = rng.choice(tv.shape[0], size=int(n), p=area / total)
+    u = rng.random((int(n), 2))
+    flip = u.sum(1) > 1
+    u[flip] = 1 - u[flip]
+    c = tv[tri]
+    return c[:, 0] + u[:, :1] * (c[:, 1] - c[:, 0]) + u[:, 1:] * (c[:, 2] - c[:, 0])
+
+
+def _surface_samples_for(tri_vertices, spacing, lo, hi, rng, cap=400_000):
+    """Surface samples about spacing/2 apart over triangles touching the box [lo, hi]."""
+    tv = np.asarray(tri_vertices, np.float64).reshape(-1, 3, 3)
+    if tv.shape[0] == 0:
+        return np.zeros((0, 3))
+    tmin, tmax = tv.min(1), tv.max(1)
+    near = np.all((tmax >= lo) & (tmin <= hi), axis=1)
+    tv = tv[near]
+    area = 0.5 * np.linalg.norm(np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]), axis=1).sum()
+    n = int(np.clip(4.0 * area / max(spacing, 1e-30) ** 2, 256, cap))
+    pts = sample_surface(tv, n, rng)
+    # triangle corners too, so small triangles are never missed
+    return np.concatenate([pts, tv.reshape(-1, 3)[:cap]])
+
+
+def push_out_of_geometry(tracer, positions: np.ndarray, rng: np.random.Generator, *,
+                         margin: float, n_rays: int = INSIDE_RAYS,
+                         backface_fraction: float = BACKFACE_FRACTION) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Move probes out of solid geometry (or mark them for dropping).
+
+    A probe is *inside* when more than ``backface_fraction`` of ``n_rays``
+    uniform-sphere rays hit a triangle from behind. It is moved along the
+    direction of its nearest back-face hit to ``margin`` past that face
+    (the shortest escape among the rays), then tested again.
+
+    Parameters
+    ----------
+    tracer : uberbake.raytrace.RayTracer.
+    positions : (p, 3) float.
+    margin : distance past the escaping face (stage units).
+
+    Returns
+    -------
+    positions : (p, 3) float64 (moved where needed).
+    keep : (p,) bool, False for probes still inside after the move.
+    moved : (p,) bool.
+    """
+    pos = np.array(positions, np.float64).reshape(-1, 3)
+    p = pos.shape[0]
+    keep = np.ones(p, bool)
+    moved = np.zeros(p, bool)
+    if p == 0 or tracer.n_triangles == 0:
+        return pos, keep, moved
+
+    def test(idx):
+        d, _ = uniform_sphere(stratified_2d(idx.size, n_rays, rng))            # (k, r, 3)
+        o = np.repeat(pos[idx], n_rays, axis=0)
+        d = d.reshape(-1, 3)
+        h = tracer.intersect(o, d)
+        back = h.hit & (np.einsum("ij,ij->i", d, h.ng.astype(np.float64)) > 0)
+        frac = back.reshape(idx.size, n_rays).mean(1)
+        t = np.where(back, h.t.astype(np.float64), np.inf).reshape(idx.size, n_rays)
+        j = np.argmin(t, axis=1)
+        return frac > backface_fraction, t[np.arange(idx.size), j], d.reshape(idx.size, n_rays, 3)[np.arange(idx.size), j]
+
+    idx = np.arange(p)
+    inside, t, d = test(idx)
+    ins = idx[inside]
+    if ins.size:
+        pos[ins] = pos[ins] + d[inside] * (t[inside] + margin)[:, None]
+        moved[ins] = True
+        still, _, _ = test(ins)
+        keep[ins[still]] = False
+    return pos, keep, moved
+
+
+def _drop_crowded(pos, keep, moved, min_dist):
+    """Drop moved probes closer than min_dist to another kept probe."""
+    from scipy.spatial import cKDTree
+    cand = np.flatnonzero(moved & keep)
+    if cand.size == 0:
+        return keep
+    tree = cKDTree(pos[keep])
+    d, _ = tree.query(pos[cand], k=2)
+    keep = keep.copy()
+    keep[cand[d[:, 1] < min_dist]] = False
+    return keep
+
+
+# -- placement --------------------------------------------------------------------------------
+def octree_probe_points(lo, hi, min_spacing: float, max_spacing: float,
+                        surface_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of an adaptive octree refined toward surface samples.
+
+    Parameters
+    ----------
+    lo, hi : (3,) float box.
+    min_spacing, max_spacing : float, leaf sizes lie in [min_spacing, max_spacing]
+        (per axis the coarse size is shrunk to tile the box exactly).
+    surface_points : (s, 3) float samples of the geometry.
+
+    Returns
+    -------
+    points : (p, 3) float64 unique leaf corners.
+    spacing : (p,) float64 size (longest axis) of the finest leaf touching each point.
+    """
+    from scipy.spatial import cKDTree
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    ext = np.maximum(hi - lo, 1e-12)
+    min_spacing = max(float(min_spacing), 1e-12)
+    max_spacing = max(float(max_spacing), min_spacing)
+    levels = max(0, int(math.floor(math.log2(max_spacing / min_spacing) + 1e-9)))
+    n0 = np.maximum(np.ceil(ext / max_spacing - 1e-9), 1).astype(np.int64)
+    size0 = ext / n0                                                    # (3,) coarse cell size
+    fine = size0 / 2 ** levels
+    tree = cKDTree(surface_points) if len(surface_points) else None
+    cells = np.stack(np.meshgrid(*[np.arange(k) for k in n0], indexing="ij"), -1).reshape(-1, 3)
+    cells = cells * 2 ** levels                                         # fine-lattice corner
+    leaves, leaf_level = [], []
+    for level in range(levels + 1):
+        step = 2 ** (levels - level)
+        if level == levels or tree is None:
+            leaves.append(cells); leaf_level.append(np.full(len(cells), level))
+            break
+        size = fine * step
+        centre = lo + (cells + 0.5 * step) * fine
+        dist, _ = tree.query(centre, distance_upper_bound=float(np.linalg.norm(size)) + 2 * fine.max())
+        split = dist < 0.5 * np.linalg.norm(size) + fine.max()
+        leaves.append(cells[~split]); leaf_level.append(np.full(int((~split).sum()), level))
+        half = step // 2
+        off = np.array([[i, j, k] for i in (0, half) for j in (0, half) for k in (0, half)], np.int64)
+        cells = (cells[split][:, None, :] + off[None]).reshape(-1, 3)
+        if cells.size == 0:
+            break
+    leaves = np.concatenate(leaves) if leaves else np.zeros((0, 3), np.int64)
+    leaf_level = np.concatenate(leaf_level)
+    step = 2 ** (levels - leaf_level)
+    corner_off = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
+    corners = (leaves[:, None, :] + corner_off[None] * step[:, None, None]).reshape(-1, 3)
+    csize = np.repeat(step, 8).astype(np.float64) * float(fine.max())
+    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
+    spacing = np.full(len(uniq), np.inf)
+    np.minimum.at(spacing, inv.ravel(), csize)
+    return lo + uniq * fine, spacing
+
+
+def sample_lattice(level: int) -> np.ndarray:
+    """(K, 4) float64 barycentrics of the visibility samples of a tet, K = C(level+3, 3).
+
+    Lattice points ``a`` (non-negative integers summing to ``level``) pulled
+    inside: ``b = (a + 1/2) / (level + 2)``, so every sample is interior.
+    """
+    level = int(level)
+    a = np.array([(i, j, k, level - i - j - k) for i in range(level + 1)
+                  for j in range(level + 1 - i) for k in range(level + 1 - i - j)], np.float64)
+    return (a + 0.5) / (level + 2.0)
+
+
+# -- the grid -----------------------------------------------------------------------------------
+@dataclass
+class GlobalGrid:
+    """A tetrahedral probe grid.
+
+    positions : (p, 3) float64 probe positions (world, stage units).
+    tets : (m, 4) int32 probe indices.
+    neighbors : (m, 4) int32 tet across the face opposite vertex i (-1 boundary).
+    face_visibility : (m, 4) uint64; bit k of ``[t, i]`` = probe ``tets[t, i]`` sees
+        visibility sample k of tet t (``sample_bary[k]``). All ones = no visibility data.
+    sample_bary : (K, 4) float64 visibility sample barycentrics (`sample_lattice`), K <= 64.
+    spacing : (p,) float64 local probe spacing (octree leaf size; nan for tetwild).
+    """
+
+    positions: np.ndarray
+    tets: np.ndarray
+    neighbors: np.ndarray
+    face_visibility: np.ndarray
+    sample_bary: np.ndarray
+    spacing: np.ndarray | None = None
+    _locator: TetLocator | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def n_probes(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def locator(self) -> TetLocator:
+        if self._locator is None:
+            self._locator = TetLocator(self.positions, self.tets, self.neighbors)
+        return self._locator
+
+    def weights(self, points: np.ndarray, normals: np.ndarray | None = None, *,
+                use_visibility: bool = True, start=None) -> tuple[np.ndarray, np.ndarray]:
+        """Tet and probe weights per query point.
+
+        points : (n, 3) float.
+        normals : (n, 3) float unit or None. When given, the visibility sample is the
+            nearest one **in front of** the normal (for receivers on a surface whose
+            normal points away from the geometry they lie on: walls, floors); None
+            picks the nearest sample (points in the air: particles, object centres).
+        Returns tet (n,) int32 (clamped to the nearest tet outside the grid, -1 only
+        for an empty grid) and w (n, 4) float64 (sum 1, >= 0 outside the grid).
+        """
+        p = np.asarray(points, np.float64).reshape(-1, 3)
+        n = p.shape[0]
+        if self.tets.shape[0] == 0:
+            return np.full(n, -1, np.int32), np.zeros((n, 4))
+        tet, w = self.locator.locate(p, start, clamp=True)
+        if not use_visibility or n == 0:
+            return tet, w
+        corners = self.positions[self.tets[tet]]                         # (n, 4, 3)
+        samples = np.einsum("kj,njc->nkc", self.sample_bary, corners)    # (n, K, 3)
+        d2 = ((samples - p[:, None, :]) ** 2).sum(-1)
+        if normals is not None:
+            nrm = np.asarray(normals, np.float64).reshape(-1, 3)
+            side = np.einsum("nkc,nc->nk", samples - p[:, None, :], nrm)
+            front = side >= 0
+            any_front = front.any(1, keepdims=True)
+            d2 = np.where(front | ~any_front, d2, np.inf)
+        k = np.argmin(d2, axis=1).astype(np.uint64)
+        bits = (self.face_visibility[tet] >> k[:, None]) & np.uint64(1)  # (n, 4)
+        wv = w * bits.astype(np.float64)
+        s = wv.sum(1, keepdims=True)
+        ok = s[:, 0] > 1e-12
+        w = np.where(ok[:, None], wv / np.where(ok, s[:, 0], 1.0)[:, None], w)
+        return tet, w
+
+    def interpolate(self, sh_coeffs: np.ndarray, points: np.ndarray, side_normals: np.ndarray | None = None,
+                    *, use_visibility: bool = True) -> np.ndarray:
+        """(n, nc, C) float64 radiance SH interpolated at points (see `weights`).
+
+        sh_coeffs : (p, nc, C) float radiance SH per probe.
+        side_normals : (n, 3) or None, passed to `weights` as ``normals``.
+        """
+        sh = np.asarray(sh_coeffs, np.float64)
+        tet, w = self.weights(points, side_normals, use_visibility=use_visibility)
+        if self.tets.shape[0] == 0:
+            return np.zeros((len(tet),) + sh.shape[1:])
+        return np.einsum("ni,nijc->njc", w, sh[self.tets[tet]])
+
+    def evaluate(self, sh_coeffs: np.ndarray, points: np.ndarray, normals: np.ndarray, *,
+                 use_visibility: bool = True, on_surface: bool = False) -> np.ndarray:
+        """(n, C) float64 irradiance >= 0 at points (n, 3) for unit normals (n, 3).
+
+        sh_coeffs : (p, nc, C) float radiance SH per probe (e.g. from `gather_probes`).
+        on_surface : the points lie on static surfaces facing their normals; the
+            visibility sample is then picked on the normal's side (`weights`).
+        """
+        nrm = np.asarray(normals, np.float64).reshape(-1, 3)
+        sh = self.interpolate(sh_coeffs, points, nrm if on_surface else None,
+                              use_visibility=use_visibility)
+        return irradiance_at(sh, nrm)
+
+
+def compute_face_visibility(tracer, positions: np.ndarray, tets: np.ndarray, sample_bary: np.ndarray,
+                            *, progress: Callable[[float], None] | None = None) -> np.ndarray:
+    """(m, 4) uint64 visibility masks (see `GlobalGrid`): one shadow ray per (tet, vertex, sample).
+
+    positions : (p, 3) float; tets : (m, 4) int; sample_bary : (K, 4) float, K <= 64.
+    """
+    tets = np.asarray(tets, np.int64)
+    m, K = tets.shape[0], sample_bary.shape[0]
+    if K > 64:
+        raise ValueError(f"at most 64 visibility samples per tet, got {K}")
+    out = np.zeros((m, 4), np.uint64)
+    if m == 0:
+        return out
+    per = 4 * K
+    step = max(1, _RAY_CHUNK // per)
+    weights = (np.uint64(1) << np.arange(K, dtype=np.uint64))
+    for s in range(0, m, step):
+        e = min(m, s + step)
+        corners = positions[tets[s:e]]                                   # (b, 4, 3)
+        samples = np.einsum("kj,bjc->bkc", sample_bary, corners)         # (b, K, 3)
+        o = np.broadcast_to(corners[:, :, None, :], (e - s, 4, K, 3)).reshape(-1, 3)
+        v = (samples[:, None, :, :] - corners[:, :, None, :]).reshape(-1, 3)
+        L = np.linalg.norm(v, axis=1)
+        d = v / np.maximum(L, 1e-300)[:, None]
+        occ = tracer.occluded(o, d, tfar=L * (1.0 - 1e-6))
+        vis = (~occ).reshape(e - s, 4, K)
+        out[s:e] = (vis.astype(np.uint64) * weights).sum(-1, dtype=np.uint64)
+        if progress is not None:
+            progress(e / m)
+    return out
+
+
+def build_global_grid(scene, volume, tracer, *, rng: np.random.Generator, method: str = "delaunay",
+                      visibility_level: int = 3, visibility: bool = True,
+                      progress: Callable[[float], None] | None = None) -> GlobalGrid:
+    """Place, clean, tetrahedralise the probes of a global ProbeVolume and trace their visibility.
+
+    Parameters
+    ----------
+    scene : uberbake.scene.BakeScene (its flat triangle arrays are used).
+    volume : uberbake.scene.ProbeVolume (bounds_min/max, min_spacing, max_spacing).
+    tracer : uberbake.raytrace.RayTracer over the scene's shadow-casting triangles.
+    rng : numpy Generator (surface samples, jitter, inside-test rays).
+    method : 'delaunay' (octree probes, scipy Delaunay) or 'tetwild' (pytetwild's
+        conforming background mesh, edge length min_spacing, clipped to the volume).
+    visibility_level : sample lattice level (K = C(level+3, 3); 3 gives 20 samples).
+    visibility : trace the masks (False stores all ones).
+    progress : optional callback with a fraction in [0, 1].
+    """
+    lo = np.asarray(volume.bounds_min, np.float64)
+    hi = np.asarray(volume.bounds_max, np.float64)
+    hmin, hmax = float(volume.min_spacing), float(volume.max_spacing)
+    sample_bary = sample_lattice(visibility_level)
+    if method == "delaunay":
+        surf = _surface_samples_for(scene.tri_vertices, 0.5 * hmin, lo - hmax, hi + hmax, rng)
+        pos, spacing = octree_probe_points(lo, hi, hmin, hmax, surf)
+        fine = float(spacing.min()) if spacing.size else hmin
+        pos = np.clip(pos + rng.uniform(-0.02, 0.02, pos.shape) * fine, lo + 0.02 * fine, hi - 0.02 * fine)
+        pos, keep, moved = push_out_of_geometry(tracer, pos, rng, margin=0.25 * fine)
+        keep = _drop_crowded(pos, keep, moved, 0.3 * fine)
+        keep &= np.all((pos >= lo - 1e-9 * fine) & (pos <= hi + 1e-9 * fine), axis=1)
+        pos, spacing = pos[keep], spacing[keep]
+        if pos.shape[0] >= 4:
+            from scipy.spatial import Delaunay
+            tets = Delaunay(pos).simplices.astype(np.int32)
+        else:
+            tets = np.zeros((0, 4), np.int32)
+    elif method == "tetwild":
+        import pytetwild
+        tv = np.asarray(scene.tri_vertices, np.float64).reshape(-1, 3)
+        faces = np.arange(tv.shape[0], dtype=np.int32).reshape(-1, 3)
+        verts, tt = pytetwild.tetrahedralize(tv, faces, edge_length_abs=hmin, disable_filtering=True,
+                                             quiet=True)
+        tol = 1e-6 * float(np.linalg.norm(hi - lo))
+        inb = np.all((verts >= lo - tol) & (verts <= hi + tol), axis=1)
+        _, keep_v, _ = push_out_of_geometry(tracer, verts, rng, margin=0.0)
+        ok_v = inb & keep_v
+        tt = tt[ok_v[tt].all(1)]
+        used = np.unique(tt)
+        remap = np.full(verts.shape[0], -1, np.int64)
+        remap[used] = np.arange(used.size)
+        pos, tets = verts[used], remap[tt].astype(np.int32)
+        spacing = np.full(pos.shape[0], np.nan)
+    else:
+        raise ValueError(f"method must be 'delaunay' or 'tetwild', got {method!r}")
+    neighbors = tet_neighbors(tets)
+    if visibility:
+        vis = compute_face_visibility(tracer, pos, tets, sample_bary, progress=progress)
+    else:
+        vis = np.full((tets.shape[0], 4), np.uint64((1 << sample_bary.shape[0]) - 1), np.uint64)
+    return GlobalGrid(positions=pos, tets=tets, neighbors=neighbors, face_visibility=vis,
+                      sample_bary=sample_bary, spacing=spacing)
+
+
+# -- probe gather -------------------------------------------------------------------------------
+def gather_probes(tracer, positions: np.ndarray, n_rays: int, rng: np.random.Generator,
+                  radiance_fn: Callable, *, order: int = 1) -> np.ndarray:
+    """Project the radiance arriving at each probe onto SH (full sphere).
+
+    Stratified uniform-sphere directions per probe; the estimate is
+    ``L_lm = 4 pi / N * sum_k L(w_k) Y_lm(w_k)`` (unbiased).
+
+    Parameters
+    ----------
+    tracer : RayTracer; positions : (p, 3) float; n_rays : N rays per probe.
+    radiance_fn : ``radiance_fn(hits, dirs) -> (r, C)`` radiance arriving along each
+        ray (``hits``: raytrace.Hits of the r rays, misses have tri -1; ``dirs``:
+        (r, 3) float64 unit ray directions, for the sky on a miss).
+    order : SH order (1 -> 4 coefficients).
+
+    Returns
+    -------
+    (p, (order+1)^2, C) float64 radiance SH.
+    """
+    pos = np.asarray(positions, np.float64).reshape(-1, 3)
+    p, n_rays = pos.shape[0], int(n_rays)
+    chunk = max(1, _RAY_CHUNK // max(n_rays, 1))
+    out = None
+    for s in range(0, p, chunk):
+        e = min(p, s + chunk)
+        d, _ = uniform_sphere(stratified_2d(e - s, n_rays, rng))                  # (b, N, 3)
+        o = np.repeat(pos[s:e], n_rays, axis=0)
+        flat = d.reshape(-1, 3)
+        hits = tracer.intersect(o, flat)
+        L = np.asarray(radiance_fn(hits, flat), np.float64).reshape(e - s, n_rays, -1)
+        L = np.where(np.isfinite(L), L, 0.0)
+        sh = project_samples(d, L, 4.0 * np.pi / n_rays, order)
+        if out is None:
+            out = np.zeros((p,) + sh.shape[1:])
+        out[s:e] = sh
+    if out is None:
+        out = np.zeros((0, (order + 1) ** 2, 3))
+    return out
