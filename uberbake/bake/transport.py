@@ -564,7 +564,7 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
 
 # -- bounces and SH --------------------------------------------------------------------------
 def solve_bounces(transport: Transport, albedo, direct_E, *, max_bounces: int, tolerance: float,
-                  receiver_is_texel: bool = True, texel_L_out=None) -> BounceResult:
+                  receiver_is_texel: bool = True, texel_L_out=None, sources: bool = True) -> BounceResult:
     """Sum the bounces of the series expansion with sparse products.
 
     albedo : (n_texels, 3) float diffuse albedo of the texels (ignored for probes).
@@ -608,7 +608,7 @@ def solve_bounces(transport: Transport, albedo, direct_E, *, max_bounces: int, t
     return BounceResult(E_total=total, per_bounce_energy=energy, bounces_done=done, L_out=rho_pi * total)
 
 
-def project_sh(transport: Transport, L_out, direct_sh=None) -> np.ndarray:
+def project_sh(transport: Transport, L_out, direct_sh=None, *, sources: bool = True) -> np.ndarray:
     """Incident-radiance SH of every receiver: direct + emission + sky + reflected.
 
     L_out : (n_texels, 3) float outgoing reflected radiance (BounceResult.L_out).
@@ -618,7 +618,9 @@ def project_sh(transport: Transport, L_out, direct_sh=None) -> np.ndarray:
     Returns (n_recv, max(nc, nc'), 3) float64.
     """
     nc = transport.n_channels - 1
-    out = transport.emission_SH + transport.sky_SH + transport.apply(L_out, slice(1, None))
+    out = transport.apply(L_out, slice(1, None))
+    if sources:
+        out = out + transport.emission_SH + transport.sky_SH
     if direct_sh is not None:
         d = np.asarray(direct_sh, np.float64)
         if d.shape[1] > nc:
