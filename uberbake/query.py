@@ -80,8 +80,8 @@ class Bake:
             nrm = mesh.normals[scene.tri_local[t]]  # (k,3,3) object space
             n_obj = (nrm * bary[sel][:, :, None]).sum(1)
             M = mesh.instances[scene.tri_instance[t]][:, :3, :3]
-            inv_t = np.linalg.inv(M).transpose(0, 2, 1)
-            n_w = np.einsum("kj,kij->ki", n_obj, inv_t)
+            # row vectors: p_world = p @ M, so n_world = n @ inv(M).T
+            n_w = np.einsum("kj,kij->ki", n_obj, np.linalg.inv(M))
             out[sel] = n_w
         return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)
 

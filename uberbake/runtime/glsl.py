@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 from uberbake.errors import RuntimeContextError, UberBakeError
 
-__all__ = ["LINE_STRIDE", "GLSLError", "ShaderSource", "build_source", "create_context",
-           "program", "compute_shader"]
+__all__ = ["LINE_STRIDE", "GLSL_VERSION", "GLSLError", "ShaderSource", "build_source", "rewrite_log",
+           "create_context", "program", "compute_shader"]
 
 #: Line-number offset between the files of one shader (a file must be shorter).
 LINE_STRIDE = 10000
