@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from pxr import Usd, UsdGeom
 
 from uberbake.usd_io import authoring, shapes
@@ -52,5 +54,28 @@ def emitting_plane(folder, *, size=40.0, height=1.0, Le=1.0, name="plane.usda"):
     shapes.add_quad(stage, "/World/Sky", [(-h, height, -h), (h, height, -h), (h, height, h), (-h, height, h)],
                     material=glow)
     authoring.set_lightmap_settings(stage.GetPrimAtPath("/World/Sky"), receive="none")
+    stage.Save()
+    return path
+
+
+def room_with_sets(folder, *, name="sets.usda", weights=None, dynamic=True, threshold=None):
+    """A closed grey room (6 x 3 x 6) with a base light and three overlapping light sets.
+
+    ``weights`` (list of 3 RGB) scales each set's light intensity (for reference bakes
+    with ``dynamic=False``).
+    """
+    stage, path = _new(folder, name)
+    grey = shapes.add_preview_material(stage, "/World/Looks/Grey", (0.5,) * 3)
+    shapes.add_box_mesh(stage, "/World/Room", (-3, 0, -3), (3, 3, 3), inward=True, material=grey)
+    shapes.add_box_mesh(stage, "/World/Block", (-0.5, 0, -0.5), (0.5, 1, 0.5), material=grey)
+    shapes.add_light(stage, "/World/Lights/Base", "sphere", radius=0.1, intensity=20.0, translate=(2, 2.5, 2))
+    spots = [(-2, 1.5, -2), (0, 2.5, -1.5), (-1.5, 1.0, 1.5)]
+    for k, pos in enumerate(spots):
+        w = np.ones(3) if weights is None else np.asarray(weights[k], float) * np.ones(3)
+        color = w / w.max() if w.max() > 0 else np.ones(3)
+        shapes.add_light(stage, f"/World/Lights/L{k}", "sphere", radius=0.1, intensity=30.0 * float(w.max()),
+                         color=tuple(color), translate=pos)
+        authoring.define_light_set(stage, f"/World/Sets/S{k}", [f"/World/Lights/L{k}"], dynamic=dynamic,
+                                   receiver_threshold=threshold)
     stage.Save()
     return path

@@ -144,9 +144,12 @@ def cmd_sample(args) -> int:
         raise UberBakeError(f"expected an (n, 6) array of x y z nx ny nz, got shape {pts.shape}", file=args.points)
     if not np.isfinite(pts).all():
         raise UberBakeError("points contain NaN or Inf", file=args.points)
+    if args.base and args.weights:
+        _err("sample", "--base and --weights exclude each other")
+        return 2
     bake = open_bake(args.bake)
     weights = parse_weights(args.weights) if args.weights else None
-    res = bake.sample(pts[:, :3], pts[:, 3:], weights=weights)
+    res = bake.sample(pts[:, :3], pts[:, 3:], weights=weights, base_only=args.base)
     if args.out:
         np.save(args.out, res.irradiance)
     if args.json or not args.out:
@@ -211,7 +214,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--points", required=True, metavar="P.npy", help="(n, 6) float array: x y z nx ny nz")
     sp.add_argument("-o", "--out", metavar="OUT.npy", help="write (n, 3) irradiance here")
     sp.add_argument("--json", action="store_true", help="print per-point results as JSON (default without -o)")
-    sp.add_argument("--weights", metavar="NAME=W[,NAME=W...]", help="light-set weights (W or r:g:b)")
+    sp.add_argument("--weights", metavar="NAME=W[,NAME=W...]",
+                    help="light-set and door weights, W or r:g:b; NAME is the prim path or the name where "
+                    "unique; sets not named keep their default weight (doors: default opening)")
+    sp.add_argument("--base", action="store_true",
+                    help="evaluate the base alone (every dynamic set off, every door closed)")
     sp.set_defaults(func=cmd_sample)
     return p
 
@@ -232,6 +239,15 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         _err(args.command, "interrupted; no partial output was left")
         return 130
+    except Exception as e:  # a bug, not an input problem: say so, keep the trace on request
+        import os
+        import traceback
+
+        if os.environ.get("UBERBAKE_DEBUG"):
+            traceback.print_exc()
+        _err(args.command, f"internal error ({type(e).__name__}: {e}); please report it "
+                           "(set UBERBAKE_DEBUG=1 for the traceback)")
+        return 1
 
 
 if __name__ == "__main__":

@@ -85,9 +85,49 @@ class Bake:
             out[sel] = n_w
         return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)
 
-    def sample(self, points, normals, weights=None) -> SampleResult:
-        """Irradiance (n,3) at points (n,3) for normals (n,3), plus which storage answered."""
+    def pages_for(self, weights: dict | None = None, *, base_only: bool = False):
+        """Encoded page stacks (list of (H, W, C)) for a state of the sets.
+
+        ``weights`` maps a set's or door's prim path (or its name, where unique) to an
+        RGB weight; sets not named keep their default weight (doors: their default
+        opening), so ``weights=None`` is the state a level loads in. ``base_only``
+        gives L_B (every set off, every door closed): the stored EXR pages.
+        """
+        sets = self.data.sets
+        if base_only or sets is None or not sets.contributions:
+            if weights:
+                raise UberBakeError("this bake has no dynamic light sets or doors to weight",
+                                    file=self.data.bake_path)
+            return self.page_stack
+        weights = weights or {}
+        check_weight_names(sets.contributions, weights, self.data.bake_path)
+        from uberbake.bake.lightsets import combine
+        from uberbake.bake.texels import dilate
+        from uberbake.encode import encode_texels
+
+        sh = combine(sets.base_sh, sets.contributions, weights)
+        names, values = encode_texels(self.data.encoding, sh, sets.normal.astype(np.float64))
+        out = []
+        for p, stack in enumerate(self.page_stack):
+            h, w = stack.shape[:2]
+            sel = (sets.page == p) & sets.valid
+            img = np.zeros((h, w, values.shape[1]), np.float32)
+            filled = np.zeros((h, w), bool)
+            img[sets.y[sel], sets.x[sel]] = values[sel]
+            filled[sets.y[sel], sets.x[sel]] = True
+            img = dilate(img, filled, iterations=4)
+            order = [list(names).index(n) for n in self.channel_names]
+            out.append(img[:, :, order])
+        return out
+
+    def sample(self, points, normals, weights=None, *, base_only: bool = False) -> SampleResult:
+        """Irradiance (n,3) at points (n,3) for normals (n,3), plus which storage answered.
+
+        weights / base_only: the state of the light sets and doors (see ``pages_for``).
+        """
         from uberbake.encode import decode_channels
+
+        stacks = self.pages_for(weights, base_only=base_only)
 
         points = np.asarray(points, np.float64)
         normals = np.asarray(normals, np.float64)
@@ -103,12 +143,30 @@ class Bake:
             vals = np.zeros((ok.sum(), len(self.channel_names)))
             for p in np.unique(page[ok]):
                 m = page[ok] == p
-                vals[m] = bilinear(self.page_stack[p], px[m])
+                vals[m] = bilinear(stacks[p], px[m])
             n_surf = self._surface_normal(tri[ok], bary[ok])
             out[ok] = decode_channels(d.encoding, self.channel_names, vals, nq[ok], n_surf)
             src[ok] = "lightmap"
         out = np.where(np.isfinite(out), out, 0.0)
         return SampleResult(irradiance=out, source=src.astype(str))
+
+
+def check_weight_names(contributions, weights: dict, file=None) -> None:
+    """Every weight must name exactly one set or door (by prim path, or by name where unique)."""
+    paths = {c.path for c in contributions}
+    names = {}
+    for c in contributions:
+        names.setdefault(c.name, []).append(c.path)
+    for key in weights:
+        if key in paths:
+            continue
+        if key in names:
+            if len(names[key]) > 1:
+                raise UberBakeError(f"weight name {key!r} is ambiguous: {', '.join(names[key])}; use the prim path",
+                                    file=file)
+            continue
+        known = ", ".join(sorted(paths)) or "none"
+        raise UberBakeError(f"no light set or door named {key!r} in this bake (known: {known})", file=file)
 
 
 def bilinear(img: np.ndarray, px: np.ndarray) -> np.ndarray:

@@ -13,12 +13,14 @@ costs no extra rays); the other lights are sampled with shadow rays.
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import asdict
 
 import numpy as np
 
 from uberbake.bake.result import BakeReport, LightmapPages, finite_or_raise
 from uberbake.errors import BakeInputError, OutputError
+from uberbake.scene import Diagnostic
 from uberbake.settings import BakeSettings, resolve_settings
 
 # Bytes the factored transport operator costs per gather ray: 4 bilinear taps
@@ -101,7 +103,8 @@ def bake_stage(stage_path: str, out_path: str, *, quality=None, samples=None, bo
         n_pages=len(atlas.page_sizes), page_sizes=[tuple(int(v) for v in s) for s in atlas.page_sizes],
         utilisation=[float(u) for u in atlas.utilisation], rays_traced=result["rays_traced"],
         bounces_done=result["bounces_done"], per_bounce_energy=result["per_bounce_energy"],
-        settings=asdict(settings), diagnostics=scene.diagnostics, stats=result["stats"],
+        settings=asdict(settings), diagnostics=tuple(scene.diagnostics) + tuple(result["warnings"]),
+        stats=result["stats"], contributions=result["contributions"],
     )
 
 
@@ -154,19 +157,33 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
                              file=scene.stage_path)
     receiver_mesh = scene.tri_mesh[texels.tri]
 
-    # Lights by role: dome lights come through the gather rays' misses.
-    domes = [i for i, l in enumerate(scene.lights) if l.kind == "dome"]
-    baked = [i for i, l in enumerate(scene.lights) if l.kind != "dome" and l.direct == "baked"]
-    runtime = [i for i, l in enumerate(scene.lights) if l.kind != "dome" and l.direct != "baked"]
+    # Lights by role. Lights of dynamic sets are not in the base (L_B = every
+    # dynamic set off); dome lights reach receivers through escaping gather rays.
+    warnings = []
+    dynamic_sets = [j for j, ls in enumerate(scene.light_sets) if ls.dynamic]
+    in_dynamic = set()
+    for j in dynamic_sets:
+        for i in scene.light_sets[j].lights:
+            if scene.lights[i].kind == "dome":
+                warnings.append(Diagnostic("warning", scene.lights[i].path,
+                                           "dome lights cannot be switched as part of a dynamic light set "
+                                           f"({scene.light_sets[j].path}); baked into the base"))
+            else:
+                in_dynamic.add(i)
+    base_ids = [i for i in range(len(scene.lights)) if i not in in_dynamic]
+    domes = [i for i in base_ids if scene.lights[i].kind == "dome"]
+    baked = [i for i in base_ids if scene.lights[i].kind != "dome" and scene.lights[i].direct == "baked"]
+    runtime = [i for i in base_ids if scene.lights[i].kind != "dome" and scene.lights[i].direct != "baked"]
     dome_lights = [scene.lights[i] for i in domes]
     sky = (lambda d: sky_radiance(dome_lights, d)) if dome_lights else None
     dome_runtime = bool(domes) and all(scene.lights[i].direct != "baked" for i in domes)
 
+    t_base0 = time.perf_counter()
     transport = build_transport(tracer, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
                                 n_rays=settings.gather_samples, rng=gather_rng, sky=sky,
                                 sh_order=settings.sh_order, progress=progress)
 
-    shadow_tracers = _shadow_tracers(scene, tracer, baked + runtime)
+    shadow_tracers = _shadow_tracers(scene, tracer, range(len(scene.lights)))
     progress("direct", 0, 1)
     nc = (settings.sh_order + 1) ** 2
     E_baked = np.zeros((texels.n, 3))
@@ -198,17 +215,42 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     progress("bounces", 1, 1)
     E = np.maximum(finite_or_raise("irradiance", E), 0.0)
     finite_or_raise("SH", sh)
+    t_base = time.perf_counter() - t_base0
+
+    # Dynamic light sets: their direct light, propagated through the same operator.
+    from uberbake.bake.lightsets import BaseContext, bake_light_set
+
+    ctx = BaseContext(tracer=tracer, texels=texels, transport=transport, shadow_tracers=shadow_tracers,
+                      receiver_mesh=receiver_mesh, base_L_out=res.L_out, atlas=atlas, sky=sky,
+                      base_lights=base_ids)
+    contributions = []
+    t_sets0 = time.perf_counter()
+    for k, j in enumerate(dynamic_sets):
+        progress("light sets", k, len(dynamic_sets))
+        c = bake_light_set(scene, j, ctx, settings, seed_key=j)
+        finite_or_raise(f"light set {c.path}", c.sh)
+        contributions.append(c)
+        rays += c.rays
+    if dynamic_sets:
+        progress("light sets", len(dynamic_sets), len(dynamic_sets))
+    t_sets = time.perf_counter() - t_sets0
 
     progress("encode", 0, 1)
-    pages = encode_pages(texels, atlas, E, sh, settings)
+    from uberbake.encode import match_irradiance
+
+    base_sh = match_irradiance(sh, texels.normal.astype(np.float64), E)
+    pages = encode_pages(texels, atlas, E, base_sh, settings, matched=True)
     progress("encode", 1, 1)
     stats = {
         "transport_bytes": int(getattr(transport, "nbytes", 0)),
         "hit_fraction": float(getattr(transport, "hit_fraction", 0.0)),
+        "seconds_base": float(t_base),
+        "seconds_sets": float(t_sets),
     }
-    return dict(atlas=atlas, texels=texels, E=E, sh=sh, pages=pages,
+    return dict(atlas=atlas, texels=texels, E=E, sh=base_sh, pages=pages, contributions=contributions,
                 rays_traced=int(tracer.rays_traced + rays), bounces_done=int(res.bounces_done),
-                per_bounce_energy=[float(e) for e in res.per_bounce_energy], stats=stats)
+                per_bounce_energy=[float(e) for e in res.per_bounce_energy], stats=stats,
+                warnings=tuple(warnings), context=ctx)
 
 
 def _shadow_tracers(scene, tracer, light_ids):
@@ -228,13 +270,17 @@ def _shadow_tracers(scene, tracer, light_ids):
     return out
 
 
-def encode_pages(texels, atlas, E, sh, settings: BakeSettings) -> LightmapPages:
-    """Encode texel irradiance into page images (AHD or raw SH) and dilate the padding."""
+def encode_pages(texels, atlas, E, sh, settings: BakeSettings, *, matched: bool = False) -> LightmapPages:
+    """Encode texel irradiance into page images (AHD or raw SH) and dilate the padding.
+
+    ``matched``: ``sh`` is already DC-matched to E (``encode.match_irradiance``).
+    """
     from uberbake.bake.texels import dilate
     from uberbake.encode import encode_texels, match_irradiance
 
     normals = texels.normal.astype(np.float64)
-    sh = match_irradiance(sh, normals, E)
+    if not matched:
+        sh = match_irradiance(sh, normals, E)
     names, values = encode_texels(settings.encoding, sh, normals)
     values = finite_or_raise("encoded lightmap", values)
     pages = []

@@ -39,6 +39,7 @@ class BakeReport:
     times: dict = field(default_factory=dict)
     diagnostics: tuple = ()
     stats: dict = field(default_factory=dict)
+    contributions: list = field(default_factory=list)
 
     def summary(self, times: dict | None = None) -> str:
         t = times or self.times
@@ -51,6 +52,9 @@ class BakeReport:
             f"  bounces     {self.bounces_done} (energy added per bounce: "
             f"{', '.join(f'{e:.3g}' for e in self.per_bounce_energy)})",
         ]
+        for c in self.contributions:
+            lines.append(f"  {c.kind:<10}  {c.path}: {c.n_receivers:,} receivers stored "
+                         f"({c.dropped_fraction * 100:.2f}% of its energy dropped), {c.seconds:.2f}s")
         if "relative_error_estimate" in self.stats:
             lines.append(f"  est. error  {self.stats['relative_error_estimate'] * 100:.2f}% RMS relative (1 sigma)")
         if t:

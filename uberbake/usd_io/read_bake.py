@@ -36,6 +36,24 @@ class BakeData:
     pages: list
     tri_page: np.ndarray
     tri_uv_px: np.ndarray
+    sets: object = None
+
+
+@dataclass(frozen=True)
+class SetsData:
+    """The run-time data of a bake with dynamic sets (``OUT_sets.usdc``).
+
+    base_sh : (n, nc, 3) float32 base SH per texel; page, x, y, valid : (n,) texel layout;
+    normal : (n, 3); contributions : list of lightsets.SetContribution (E left empty).
+    """
+
+    base_sh: np.ndarray
+    page: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    valid: np.ndarray
+    normal: np.ndarray
+    contributions: list
 
 
 def load_bake(bake_path: str) -> BakeData:
@@ -116,8 +134,45 @@ def load_bake(bake_path: str) -> BakeData:
         m = tri_page == p
         tri_uv[m, :, 0] *= w
         tri_uv[m, :, 1] = (1.0 - tri_uv[m, :, 1]) * h
+    sets = _read_sets(os.path.join(folder, info["sets"])) if info.get("sets") else None
     return BakeData(bake_path=bake_path, stage_path=stage_path, info=info, scene=scene, encoding=encoding,
-                    pages=pages, tri_page=tri_page, tri_uv_px=tri_uv)
+                    pages=pages, tri_page=tri_page, tri_uv_px=tri_uv, sets=sets)
+
+
+def _read_sets(path: str) -> SetsData:
+    from pxr import Sdf
+
+    from uberbake.bake.lightsets import SetContribution
+    from uberbake.usd_io import schema as S
+
+    layer = Sdf.Layer.FindOrOpen(path)
+    if layer is None:
+        raise StageOpenError("cannot open the light-set layer of this bake", file=path)
+    root = layer.GetPrimAtPath("/LightSets")
+
+    def get(spec, name, dtype=None):
+        a = spec.attributes.get(S.NS + name)
+        if a is None:
+            raise StageOpenError(f"light-set layer lacks {S.NS + name}", file=path, prim=str(spec.path))
+        v = a.default
+        return np.asarray(v, dtype) if dtype is not None else v
+
+    nch = int(get(root, "channels"))
+    base = get(root, "base:sh", np.float32).reshape(-1, nch // 3, 3)
+    contributions = []
+    for child in root.nameChildren:
+        if child.name == "Combinations":
+            continue
+        rec = get(child, "receivers", np.int64)
+        contributions.append(SetContribution(
+            kind=str(get(child, "kind")), path=str(get(child, "source")), name=str(get(child, "name")),
+            receivers=rec, E=np.zeros((0, 3)), sh=get(child, "values", np.float32).reshape(len(rec), nch // 3, 3),
+            default_weight=np.asarray(get(child, "defaultWeight"), np.float64),
+            threshold_used=float(get(child, "thresholdUsed")), dropped_fraction=float(get(child, "droppedEnergy"))))
+    contributions.sort(key=lambda c: c.path)
+    return SetsData(base_sh=base, page=get(root, "texels:page", np.int32), x=get(root, "texels:x", np.int32),
+                    y=get(root, "texels:y", np.int32), valid=get(root, "texels:valid", np.int32).astype(bool),
+                    normal=get(root, "texels:normal", np.float32).reshape(-1, 3), contributions=contributions)
 
 
 def _asset_uv(assets_layer, mesh):

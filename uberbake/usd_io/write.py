@@ -149,6 +149,17 @@ def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = Fals
         _attr(res, S.NS + "pageSizes", Sdf.ValueTypeNames.Int2Array,
               Vt.Vec2iArray.FromNumpy(np.asarray(atlas.page_sizes, np.int32).reshape(-1, 2)))
 
+    sets_path = None
+    contributions = result.get("contributions") or []
+    if contributions:
+        sets_path = os.path.join(folder, stem + "_sets.usdc")
+        _write_sets(sets_path, scene, result)
+        with Sdf.ChangeBlock():
+            ls = Sdf.CreatePrimInLayer(layer, "/UberBakeResult/LightSets")
+            ls.specifier = Sdf.SpecifierDef
+            ls.typeName = "Scope"
+            ls.payloadList.Prepend(Sdf.Payload(_relpath(sets_path, out_path), Sdf.Path("/LightSets")))
+
     info = {
         "version": 1,
         "stage": _relpath(scene.stage_path, out_path),
@@ -160,6 +171,8 @@ def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = Fals
         "bounces": int(result["bounces_done"]),
         "metersPerUnit": float(scene.meters_per_unit),
         "assets": stem + "_assets.usda" if len(assets.rootPrims) else "",
+        "sets": os.path.basename(sets_path) if sets_path else "",
+        "stats": _stats(scene, result),
     }
     layer.customLayerData = {"uberbake": info}
     layer.documentation = f"UberBake lightmap bake of {os.path.basename(scene.stage_path)}; sublayer over the level."
@@ -170,6 +183,8 @@ def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = Fals
         assets.customLayerData = {"uberbake": {"role": "asset lightmap UVs", "bake": os.path.basename(out_path)}}
         _atomic_export(assets, apath)
         paths["assets"] = apath
+    if sets_path:
+        paths["sets"] = sets_path
     _atomic_export(layer, out_path)
     if lit:
         lit_layer = Sdf.Layer.CreateAnonymous("lit.usda")
@@ -190,6 +205,82 @@ def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = Fals
             except OSError:
                 pass
     return paths
+
+
+def _stats(scene, result) -> dict:
+    """The paper's table for this bake (see ``uberbake inspect BAKE``)."""
+    texels = result["texels"]
+    nc = result["sh"].shape[1]
+    contributions = result.get("contributions") or []
+    base_bytes = sum(int(sum(ch.nbytes // 2 for ch in page.values())) for page in result["pages"].channels)
+    set_bytes = sum(c.nbytes for c in contributions)
+    st = result.get("stats", {})
+    return {
+        "lightmapTexels": int(texels.n),
+        "llgProbes": int(st.get("llg_probes", 0)),
+        "glgProbes": int(st.get("glg_probes", 0)),
+        "lightSets": int(sum(1 for c in contributions if c.kind == "lightSet")),
+        "doors": int(sum(1 for c in contributions if c.kind == "door")),
+        "bytesWithoutSets": int(base_bytes),
+        "bytesWithSets": int(base_bytes + set_bytes + texels.n * nc * 3 * 4),
+        "secondsWithoutSets": float(st.get("seconds_base", 0.0)),
+        "secondsWithSets": float(st.get("seconds_base", 0.0) + st.get("seconds_sets", 0.0)),
+        "setReceivers": int(sum(c.n_receivers for c in contributions)),
+    }
+
+
+def _write_sets(path: str, scene, result) -> None:
+    """Binary crate layer with the run-time data: base SH per texel, each set's sparse
+    values, and the combination tables the GLSL combiner consumes (docs/bake-layer.md)."""
+    from pxr import Sdf, Vt
+
+    from uberbake.bake.combinations import cluster_receivers, masks_from_receivers, pack_values
+    from uberbake.usd_io import schema as S
+
+    texels, contributions = result["texels"], result["contributions"]
+    n = texels.n
+    base = np.ascontiguousarray(result["sh"], np.float32).reshape(n, -1)
+    combos = cluster_receivers(masks_from_receivers([c.receivers for c in contributions], n), n_receivers=n)
+    nch = base.shape[1]
+    packed = pack_values(combos, [c.sh.reshape(c.n_receivers, nch) for c in contributions],
+                         [c.receivers for c in contributions])
+    layer = Sdf.Layer.CreateAnonymous("sets.usdc")
+    F, I, I64 = Vt.FloatArray.FromNumpy, Vt.IntArray.FromNumpy, Vt.Int64Array.FromNumpy
+    T = Sdf.ValueTypeNames
+    with Sdf.ChangeBlock():
+        root = Sdf.CreatePrimInLayer(layer, "/LightSets")
+        root.specifier = Sdf.SpecifierDef
+        root.typeName = "Scope"
+        _attr(root, S.NS + "channels", T.Int, int(base.shape[1]))
+        _attr(root, S.NS + "texels:page", T.IntArray, I(texels.page.astype(np.int32)))
+        _attr(root, S.NS + "texels:x", T.IntArray, I(texels.x.astype(np.int32)))
+        _attr(root, S.NS + "texels:y", T.IntArray, I(texels.y.astype(np.int32)))
+        _attr(root, S.NS + "texels:valid", T.IntArray, I(texels.valid.astype(np.int32)))
+        _attr(root, S.NS + "texels:normal", T.FloatArray, F(texels.normal.astype(np.float32).ravel()))
+        _attr(root, S.NS + "base:sh", T.FloatArray, F(base.ravel()))
+        for k, c in enumerate(contributions):
+            spec = Sdf.CreatePrimInLayer(layer, f"/LightSets/Set_{k}")
+            spec.specifier = Sdf.SpecifierDef
+            spec.typeName = "Scope"
+            _attr(spec, S.NS + "source", T.String, c.path)
+            _attr(spec, S.NS + "name", T.String, c.name)
+            _attr(spec, S.NS + "kind", T.Token, c.kind)
+            _attr(spec, S.NS + "defaultWeight", T.Color3f, tuple(float(v) for v in c.default_weight[:3]))
+            _attr(spec, S.NS + "receivers", T.IntArray, I(c.receivers.astype(np.int32)))
+            _attr(spec, S.NS + "values", T.FloatArray, F(c.sh.astype(np.float32).ravel()))
+            _attr(spec, S.NS + "thresholdUsed", T.Float, float(c.threshold_used))
+            _attr(spec, S.NS + "droppedEnergy", T.Float, float(c.dropped_fraction))
+        cs = Sdf.CreatePrimInLayer(layer, "/LightSets/Combinations")
+        cs.specifier = Sdf.SpecifierDef
+        cs.typeName = "Scope"
+        flat = np.array([j for t in combos.sets for j in t], np.int32)
+        set_off = np.concatenate([[0], np.cumsum([len(t) for t in combos.sets])]).astype(np.int64)
+        _attr(cs, S.NS + "sets", T.IntArray, I(flat))
+        _attr(cs, S.NS + "setOffsets", T.Int64Array, I64(set_off))
+        _attr(cs, S.NS + "receivers", T.IntArray, I(combos.receivers.astype(np.int32)))
+        _attr(cs, S.NS + "offsets", T.Int64Array, I64(combos.offsets.astype(np.int64)))
+        _attr(cs, S.NS + "values", T.FloatArray, F(np.ascontiguousarray(packed, np.float32).ravel()))
+    _atomic_export(layer, path)
 
 
 def _attr(spec, name, type_name, value):

@@ -1,0 +1,217 @@
+"""Dynamic light sets: sparse additive contributions S_j over the base transport.
+
+Run time: L = L_B + sum_j w_j S_j (DESIGN.md sections 4 and 6). Light transport
+is linear, so a set reuses the base bake's gather operator: only its direct
+light is new work, and its bounces are sparse products through the same
+operator (``solve_bounces(..., sources=False)``).
+
+Where a set is stored (the paper's rule): compute its direct light and two
+bounces, keep the receivers whose luminance exceeds ``threshold`` times the
+set's intensity (its brightest receiver), and check the energy this drops; if
+it exceeds ``max_dropped_energy`` the threshold is lowered to the largest value
+that respects the bound. The stored values are the set's full solution
+(all bounces) on the kept receivers.
+
+Direct light is computed only where a set's lights can matter: receivers whose
+*unoccluded* irradiance bound (radiance x the light's solid-angle bound, no
+shadow rays) is below ``CULL`` of the set's brightest bound get no shadow rays.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+CULL = 1e-6
+
+
+@dataclass
+class BaseContext:
+    """What the base bake hands to light-set and door bakes (all doors closed)."""
+
+    tracer: object
+    texels: object
+    transport: object
+    shadow_tracers: dict
+    receiver_mesh: np.ndarray
+    base_L_out: np.ndarray
+    atlas: object = None
+    sky: object = None
+    base_lights: list = field(default_factory=list)
+
+
+@dataclass
+class SetContribution:
+    """One dynamic set's (or door's) sparse contribution.
+
+    receivers : (k,) int64 texel indices where it is stored.
+    E : (k, 3) float64 irradiance along the normal.
+    sh : (k, nc, 3) float32 incident-radiance SH, DC-matched so its irradiance at
+        the texel normal equals E (docs/encoding.md), ready to add to the base SH.
+    threshold_used : absolute luminance threshold applied.
+    dropped_fraction : fraction of the set's (direct + 2 bounces) energy not stored.
+    """
+
+    kind: str                   # 'lightSet' | 'door'
+    path: str
+    name: str
+    receivers: np.ndarray
+    E: np.ndarray
+    sh: np.ndarray
+    default_weight: np.ndarray
+    threshold_used: float = 0.0
+    dropped_fraction: float = 0.0
+    n_candidates: int = 0
+    energy: float = 0.0
+    rays: int = 0
+    seconds: float = 0.0
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n_receivers(self) -> int:
+        return int(self.receivers.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.receivers.nbytes + self.sh.nbytes)
+
+
+def irradiance_bound(light, points: np.ndarray) -> np.ndarray:
+    """(n,) upper bound of a light's unoccluded irradiance luminance at points (n, 3).
+
+    Uses radiance x min(2 pi, projected solid-angle bound) with the light's
+    bounding sphere; distant and dome lights bound everything by their full value.
+    """
+    L = float(np.dot(LUMA, np.abs(np.asarray(light.radiance, np.float64)))) * max(float(light.diffuse), 0.0)
+    n = points.shape[0]
+    if light.kind in ("distant", "dome"):
+        return np.full(n, L * 2 * np.pi)
+    M = np.asarray(light.world_from_light, np.float64)
+    centre = M[3, :3]
+    scale = float(np.max(np.linalg.norm(M[:3, :3], axis=1)))
+    if light.kind == "rect":
+        r, area = 0.5 * np.hypot(light.width, light.height), light.width * light.height
+    elif light.kind == "disk":
+        r, area = light.radius, np.pi * light.radius ** 2
+    elif light.kind == "sphere":
+        r, area = light.radius, np.pi * light.radius ** 2          # projected disk
+    else:  # cylinder
+        r, area = np.hypot(light.radius, 0.5 * light.length), 2 * light.radius * light.length
+    r *= scale
+    area *= scale * scale
+    d = np.linalg.norm(points - centre, axis=1)
+    gap = np.maximum(d - r, 1e-12)
+    return L * np.minimum(2 * np.pi, area / (gap * gap))
+
+
+def select_receivers(lum: np.ndarray, threshold: float, max_dropped: float):
+    """Receivers to store for a set from its (direct + 2 bounces) luminance per receiver.
+
+    Returns (mask (n,) bool, absolute threshold used, dropped energy fraction).
+    """
+    lum = np.maximum(np.nan_to_num(np.asarray(lum, np.float64)), 0.0)
+    total = float(lum.sum())
+    if total <= 0.0:
+        return np.zeros(lum.shape, bool), 0.0, 0.0
+    thr = float(threshold) * float(lum.max())
+    mask = lum > thr
+    dropped = float(lum[~mask].sum()) / total
+    if dropped > max_dropped:
+        # the largest threshold whose dropped energy stays within the bound; a
+        # threshold drops every receiver at or below it, ties included
+        order = np.sort(lum)
+        cum = np.cumsum(order) / total
+        through_ties = cum[np.searchsorted(order, order, side="right") - 1]
+        ok = through_ties <= max_dropped
+        thr = float(order[ok].max()) if ok.any() else 0.0
+        mask = lum > thr
+        dropped = float(lum[~mask].sum()) / total
+    return mask, thr, dropped
+
+
+def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> SetContribution:
+    """Bake dynamic light set ``scene.light_sets[set_index]`` over the base context ``ctx``.
+
+    ctx : pipeline.BaseContext (tracer, texels, transport, shadow tracers, receiver meshes).
+    seed_key : distinguishes this set's random stream (stable when other sets change).
+    """
+    from uberbake.bake.direct import direct_light
+    from uberbake.bake.transport import project_sh, solve_bounces
+    from uberbake.encode import match_irradiance
+
+    t0 = time.perf_counter()
+    ls = scene.light_sets[set_index]
+    tex = ctx.texels
+    n = tex.n
+    ids = [i for i in ls.lights if scene.lights[i].kind != "dome"]
+    baked = [i for i in ids if scene.lights[i].direct == "baked"]
+    runtime = [i for i in ids if scene.lights[i].direct != "baked"]
+    rng = np.random.default_rng(np.random.SeedSequence(settings.seed, spawn_key=(7, seed_key)))
+
+    bound = np.zeros(n)
+    for i in ids:
+        bound += irradiance_bound(scene.lights[i], tex.position)
+    cand = np.flatnonzero(bound > CULL * bound.max()) if bound.max() > 0 else np.zeros(0, np.int64)
+
+    nc = (settings.sh_order + 1) ** 2
+    E_b = np.zeros((n, 3))
+    sh_b = np.zeros((n, nc, 3))
+    E_r = np.zeros((n, 3))
+    rays = 0
+    for group, E_acc, sh_acc in ((baked, E_b, sh_b), (runtime, E_r, None)):
+        if not group or cand.size == 0:
+            continue
+        d = direct_light(scene.lights, group, ctx.tracer, tex.position[cand], tex.normal[cand],
+                         ctx.receiver_mesh[cand], n_samples=settings.light_samples, rng=rng,
+                         shadow_tracers=ctx.shadow_tracers, sh_order=settings.sh_order,
+                         geo_normals=tex.geo_normal[cand], include_dome=False)
+        E_acc[cand] = d.E
+        if sh_acc is not None:
+            sh_acc[cand] = d.sh[:, :nc]
+        rays += d.rays
+    src = E_b + E_r
+    # where to store: direct + two bounces
+    probe = solve_bounces(ctx.transport, tex.albedo, src, max_bounces=min(2, settings.max_bounces),
+                          tolerance=0.0, sources=False)
+    lum = (probe.E_total - E_r) @ LUMA
+    mask, thr, dropped = select_receivers(lum, ls.receiver_threshold, ls.max_dropped_energy)
+    # the stored values: every bounce
+    res = solve_bounces(ctx.transport, tex.albedo, src, max_bounces=settings.max_bounces,
+                        tolerance=settings.bounce_tolerance, sources=False)
+    E = np.maximum(res.E_total - E_r, 0.0)
+    sh = project_sh(ctx.transport, res.L_out, sh_b, sources=False)
+    keep = np.flatnonzero(mask)
+    sh_k = match_irradiance(sh[keep], tex.normal[keep].astype(np.float64), E[keep]) if keep.size else \
+        np.zeros((0, nc, 3))
+    return SetContribution(
+        kind="lightSet", path=ls.path, name=ls.name, receivers=keep.astype(np.int64), E=E[keep],
+        sh=sh_k.astype(np.float32), default_weight=np.asarray(ls.default_weight, np.float64),
+        threshold_used=thr, dropped_fraction=dropped, n_candidates=int(cand.size),
+        energy=float((E @ LUMA).sum()), rays=rays, seconds=time.perf_counter() - t0,
+        stats={"bounces": int(res.bounces_done)})
+
+
+def combine(base_sh: np.ndarray, contributions, weights: dict | None = None) -> np.ndarray:
+    """numpy reference of the run-time combination: base + sum_j w_j S_j per texel.
+
+    base_sh : (n, nc, 3); contributions : SetContribution list; weights : name or
+    path -> (3,) RGB weight (missing sets use their default weight; doors their
+    default opening).
+    """
+    out = np.array(base_sh, dtype=np.float64, copy=True)
+    for c in contributions:
+        w = resolve_weight(c, weights)
+        if not np.any(w):
+            continue
+        out[c.receivers] += c.sh.astype(np.float64) * w[None, None, :]
+    return out
+
+
+def resolve_weight(c, weights):
+    if weights:
+        for key in (c.path, c.name):
+            if key in weights:
+                return np.asarray(weights[key], np.float64).reshape(-1)[:3] * np.ones(3)
+    return np.asarray(c.default_weight, np.float64).reshape(-1)[:3] * np.ones(3)
