@@ -67,6 +67,12 @@ def _warn(cmd: str, message: str) -> None:
 def cmd_inspect(args) -> int:
     import uberbake  # noqa: F401  registers the plugin before any stage opens
     from uberbake.describe import describe_scene, format_describe
+    from uberbake.describe_bake import describe_bake, format_bake, is_bake_layer
+
+    if is_bake_layer(args.stage):
+        info = describe_bake(args.stage)
+        sys.stdout.write((json.dumps(info, indent=2, sort_keys=True) if args.json else format_bake(info)) + "\n")
+        return 0
     from uberbake.settings import resolve_settings
     from uberbake.usd_io.read import read_stage
 
