@@ -165,6 +165,136 @@ def cmd_sample(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- blend
+def _runtime_state(cmd: str, args, data, ctx):
+    """Pages of the state asked by --weights/--base, and the runtime's report (None: stored pages)."""
+    from uberbake.errors import BakeInputError
+    from uberbake.query import parse_weights
+    from uberbake.runtime.bake_runtime import BakeRuntime
+
+    weights = parse_weights(args.weights) if args.weights else None
+    if data.sets is None:
+        if weights:
+            raise BakeInputError("this bake has no dynamic light sets or doors to weight", file=args.bake)
+        return list(data.pages), None
+    if args.base:
+        return list(data.pages), None
+    with BakeRuntime(args.bake, ctx=ctx, data=data) as rt:
+        rt.set_weights(weights)
+        first = rt.initial_report
+        rep = rt.update()
+        sys.stderr.write(f"{PROG} {cmd}: {len(rt.sets)} set(s), {rt.combos.n_combinations} combination(s); "
+                         f"load state: {_dispatched(first)}; --weights: {_dispatched(rep)}\n")
+        return rt.pages(), rep
+
+
+def _dispatched(rep) -> str:
+    return (f"{len(rep.dispatched_combinations)} combination(s) in {rep.dispatches} dispatch(es), "
+            f"{rep.receivers_written:,} texels written")
+
+
+def cmd_blend(args) -> int:
+    import os
+
+    import uberbake  # noqa: F401
+    from uberbake.errors import OutputError
+    from uberbake.images import write_exr
+    from uberbake.runtime import create_context
+    from uberbake.usd_io.read_bake import load_bake
+
+    if args.base and args.weights:
+        _err("blend", "--base and --weights exclude each other")
+        return 2
+    out = args.out
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise OutputError("output exists and is not a folder", file=out)
+    data = load_bake(args.bake)
+    if data.sets is None and not args.weights:
+        _warn("blend", f"{args.bake}: no dynamic light sets or doors; writing the base pages")
+        pages = list(data.pages)
+        ctx = None
+    else:
+        ctx = create_context() if not args.base else None
+        try:
+            pages, _ = _runtime_state("blend", args, data, ctx)
+        finally:
+            if ctx is not None:
+                ctx.release()
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create output folder: {e.strerror}", file=out)
+    stem = os.path.splitext(os.path.basename(args.bake))[0]
+    meta = {"uberbakeEncoding": data.encoding, "uberbakeBake": os.path.basename(args.bake),
+            "uberbakeWeights": args.weights or ("base" if args.base else "default")}
+    for p, page in enumerate(pages):
+        path = os.path.join(out, f"{stem}.page{p}.exr")
+        write_exr(path, page, half=not args.float, metadata=meta)
+        sys.stdout.write(path + "\n")
+    return 0
+
+
+# --------------------------------------------------------------------------- preview
+def cmd_preview(args) -> int:
+    import os
+
+    import numpy as np
+
+    import uberbake  # noqa: F401
+    from uberbake.errors import OutputError, UberBakeError
+    from uberbake.runtime import create_context
+    from uberbake.runtime.preview import render_preview, render_sets_sheet, save_png
+    from uberbake.usd_io.read_bake import load_bake
+
+    if args.base and args.weights:
+        _err("preview", "--base and --weights exclude each other")
+        return 2
+    if not (0 < args.width <= 16384 and 0 < args.height <= 16384):
+        _err("preview", f"--width/--height must be 1..16384, got {args.width}x{args.height}")
+        return 2
+    exposure = args.exposure
+    if exposure != "auto":
+        try:
+            exposure = float(exposure)
+        except ValueError:
+            exposure = -1.0
+        if not (np.isfinite(exposure) and exposure >= 0):
+            _err("preview", f"--exposure must be 'auto' or a number >= 0, got {args.exposure!r}")
+            return 2
+    folder = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(folder):
+        raise OutputError("output folder does not exist", file=args.out)
+    data = load_bake(args.bake)
+    if args.sets_sheet and data.sets is None:
+        raise UberBakeError("--sets-sheet: this bake has no dynamic light sets or doors", file=args.bake)
+    camera = "auto"
+    if args.camera:
+        from uberbake.usd_io.camera import read_bake_camera
+
+        camera = read_bake_camera(data, args.camera)
+    unlit = args.unlit_irradiance
+    ctx = create_context()
+    try:
+        pages, _ = _runtime_state("preview", args, data, ctx)
+        img = render_preview(data, camera=camera, width=args.width, height=args.height, pages=pages,
+                             unlit_irradiance=unlit, back_faces=args.back_faces, ctx=ctx)
+        sheet = None
+        if args.sets_sheet:
+            sheet, _ = render_sets_sheet(data, camera=camera, width=args.width, height=args.height,
+                                         unlit_irradiance=unlit, back_faces=args.back_faces, ctx=ctx)
+    finally:
+        ctx.release()
+    k = save_png(img, args.out, exposure)
+    sys.stdout.write(args.out + "\n")
+    if sheet is not None:
+        root, _ = os.path.splitext(args.out)
+        sheet_path = root + "_sets.png"
+        save_png(sheet, sheet_path, exposure)
+        sys.stdout.write(sheet_path + "\n")
+    sys.stderr.write(f"{PROG} preview: {args.width}x{args.height}, exposure {k:.4g}\n")
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Bake lightmaps and light grids for USD stages, "
@@ -226,6 +356,51 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--base", action="store_true",
                     help="evaluate the base alone (every dynamic set off, every door closed)")
     sp.set_defaults(func=cmd_sample)
+
+    def weights_opt(sp):
+        sp.add_argument("--weights", metavar="NAME=W[,NAME=W...]",
+                        help="light-set and door weights, W (>= 0) or r:g:b; NAME is the prim path or the name "
+                        "where unique; sets not named keep their default weight (doors: default opening)")
+        sp.add_argument("--base", action="store_true",
+                        help="the base alone (every dynamic set off, every door closed: the stored EXR pages)")
+
+    sp = sub.add_parser("blend", help="write the lightmaps of BAKE for a state of its light sets",
+                        description="Recombine BAKE's lightmaps for light-set and door weights on the GPU "
+                        "runtime (OpenGL 4.3 compute) and write one EXR per page into DIR (created if "
+                        "missing), named STEM.pageN.exr, with the bake's channel layout. A bake without "
+                        "sets writes its base pages (with a warning) unless --weights is given (error).")
+    sp.add_argument("bake", metavar="BAKE", help="bake layer written by 'uberbake bake'")
+    sp.add_argument("-o", "--out", required=True, metavar="DIR", help="folder for the EXR pages")
+    weights_opt(sp)
+    sp.add_argument("--float", action="store_true",
+                    help="write float32 channels (default: half where the bake's half policy allows)")
+    sp.set_defaults(func=cmd_blend)
+
+    sp = sub.add_parser("preview", help="render a PNG of BAKE with its materials and baked lighting",
+                        description="Render BAKE (rasterised, headless OpenGL 4.3) shaded with its lightmaps "
+                        "for a state of its light sets (default: every set at its default weight) and "
+                        "write an 8-bit sRGB PNG.")
+    sp.add_argument("bake", metavar="BAKE", help="bake layer written by 'uberbake bake'")
+    sp.add_argument("-o", "--out", required=True, metavar="FRAME.png", help="PNG to write (its folder must exist)")
+    view = sp.add_mutually_exclusive_group()
+    view.add_argument("--camera", metavar="PRIM",
+                      help="a UsdGeom.Camera of the lit composition [BAKE, level] (vertical field of view "
+                      "from focalLength and verticalAperture)")
+    view.add_argument("--view", choices=["auto"], default=None,
+                      help="automatic 3/4 view that sees the most front faces (default)")
+    weights_opt(sp)
+    sp.add_argument("--sets-sheet", action="store_true",
+                    help="also write FRAME_sets.png: the base, then each set or door alone at weight 1")
+    sp.add_argument("--width", type=int, default=640, metavar="W", help="image width (default: 640)")
+    sp.add_argument("--height", type=int, default=480, metavar="H", help="image height (default: 480)")
+    sp.add_argument("--exposure", default="auto", metavar="X",
+                    help="linear exposure multiplier, or 'auto' (99th percentile to white; default)")
+    sp.add_argument("--unlit-irradiance", type=float, default=0.0, metavar="E",
+                    help="irradiance of surfaces without a lightmap (probe-lit, receive none); default 0")
+    sp.add_argument("--back-faces", choices=["black", "cull"], default="black",
+                    help="'black': drawn black, they occlude (default); 'cull': not drawn, a cutaway that "
+                    "sees into closed rooms from outside (also used to choose --view auto)")
+    sp.set_defaults(func=cmd_preview)
     return p
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from uberbake.errors import OutputError, UberBakeError
 
 __all__ = ["DEFAULT_ALBEDO", "AUTO_VIEWS", "camera_auto", "camera_matrices", "vertex_data", "render_preview",
-           "tone_map", "save_png", "contact_sheet"]
+           "render_sets_sheet", "tone_map", "save_png", "contact_sheet"]
 
 #: Albedo of triangles whose material index is -1 (BakeScene convention).
 DEFAULT_ALBEDO = 0.5
@@ -276,8 +276,9 @@ class _Renderer:
                 self.objs.append(vao)
                 self.vaos[mode] = vao
 
-    def draw(self, mode: str, clip_from_world: np.ndarray, width: int, height: int) -> np.ndarray:
-        """(height, width, 3) float32, row 0 at the top."""
+    def draw(self, mode: str, clip_from_world: np.ndarray, width: int, height: int,
+             cull: bool = False) -> np.ndarray:
+        """(height, width, 3) float32, row 0 at the top; ``cull``: back faces are not drawn."""
         import moderngl
 
         ctx = self.ctx
@@ -292,7 +293,12 @@ class _Renderer:
             fbo.use()
             ctx.viewport = (0, 0, width, height)
             fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            ctx.disable(moderngl.CULL_FACE)
+            if cull:
+                ctx.front_face = "ccw"
+                ctx.cull_face = "back"
+                ctx.enable(moderngl.CULL_FACE)
+            else:
+                ctx.disable(moderngl.CULL_FACE)
             ctx.enable(moderngl.DEPTH_TEST)
             ctx.depth_func = "<"
             if mode in self.vaos:
@@ -309,7 +315,7 @@ class _Renderer:
         self.objs = []
 
 
-def _auto_camera(renderer: _Renderer, scene, width: int, height: int) -> dict:
+def _auto_camera(renderer: _Renderer, scene, width: int, height: int, cull: bool = False) -> dict:
     """The first of `AUTO_VIEWS` whose visible front-face coverage is >= 90 % of the best one."""
     up = getattr(scene, "up_axis", "Y")
     w = min(width, 96)
@@ -319,13 +325,13 @@ def _auto_camera(renderer: _Renderer, scene, width: int, height: int) -> dict:
         cam = camera_auto(scene.bounds_min, scene.bounds_max, up, azimuth_deg=az, elevation_deg=el)
         clip, _, _ = camera_matrices(cam, w, h, scene.bounds_min, scene.bounds_max)
         cams.append(cam)
-        scores.append(float(renderer.draw("coverage", clip, w, h)[..., 0].sum()))
+        scores.append(float(renderer.draw("coverage", clip, w, h, cull)[..., 0].sum()))
     best = max(scores)
     return next(c for c, s in zip(cams, scores) if s >= 0.9 * best)
 
 
 def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 480, weights=None,
-                   pages=None, unlit_irradiance=0.0, ctx=None) -> np.ndarray:
+                   pages=None, unlit_irradiance=0.0, back_faces: str = "black", ctx=None) -> np.ndarray:
     """Render a bake with its materials and baked lighting.
 
     Parameters
@@ -342,15 +348,23 @@ def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 48
         camera, vertical field of view in degrees.
     width, height : int
         Image size in pixels.
-    weights : None
-        Light-set weights. Not supported yet (the combined pages of the
-        run-time combiner can be passed as ``pages``); anything but None or
-        an empty dict raises `UberBakeError`.
+    weights : dict or None
+        Light-set and door weights {prim path or unique name: float or (3,)}; sets
+        not named keep their default weight. The pages are then recombined by the
+        GPU runtime (`uberbake.runtime.bake_runtime.BakeRuntime`, sharing ``ctx``)
+        from the bake's light-set layer; None or {} shades with ``bake_data.pages``
+        (the stored base). Excludes ``pages``; `UberBakeError` for a bake without
+        sets or an unknown name.
     pages : list of dict channel -> (H, W) float or None
-        Pages to shade with instead of ``bake_data.pages`` (same layout).
+        Pages to shade with instead of ``bake_data.pages`` (same layout), e.g.
+        ``BakeRuntime.pages()``.
     unlit_irradiance : float or (3,) float
         Irradiance given to triangles without a lightmap (page -1); 0 draws
         them black (plus their emission).
+    back_faces : 'black' | 'cull'
+        'black' (default): back faces are drawn black and occlude; 'cull': they are
+        not drawn, a cutaway that looks into closed rooms from outside (their outer
+        sides are the walls' back faces). 'auto' views are chosen the same way.
     ctx : moderngl.Context or None
         Context to render with (default: a new headless one, released after).
 
@@ -361,8 +375,13 @@ def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 48
     """
     from uberbake.runtime import glsl
 
-    if weights:
-        raise UberBakeError("preview: light-set weights are not supported yet; pass the combined pages as pages=")
+    if back_faces not in ("black", "cull"):
+        raise UberBakeError(f"preview: back_faces must be 'black' or 'cull', got {back_faces!r}")
+    cull = back_faces == "cull"
+    if weights and pages is not None:
+        raise UberBakeError("preview: weights and pages exclude each other")
+    if weights and getattr(bake_data, "sets", None) is None:
+        raise UberBakeError("preview: light-set weights given but this bake has no dynamic light sets or doors")
     width, height = int(width), int(height)
     if not (0 < width <= 16384 and 0 < height <= 16384):
         raise UberBakeError(f"preview: image size must be 1..16384, got {width}x{height}")
@@ -386,17 +405,58 @@ def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 48
         ctx = glsl.create_context()
     renderer = None
     try:
+        if weights:
+            from uberbake.runtime.bake_runtime import BakeRuntime
+
+            with BakeRuntime(bake_data.bake_path, ctx=ctx, data=bake_data) as runtime:
+                runtime.set_weights(weights)
+                pages = runtime.pages()
+            arrays, page_size = _page_arrays(pages, slots)
+            verts = vertex_data(bake_data, page_size)
         renderer = _Renderer(ctx, bake_data.encoding, arrays, defines, verts, unlit)
         if auto:
-            camera = _auto_camera(renderer, scene, width, height)
+            camera = _auto_camera(renderer, scene, width, height, cull)
             clip_from_world, _, _ = camera_matrices(camera, width, height, scene.bounds_min, scene.bounds_max)
-        img = renderer.draw("radiance", clip_from_world, width, height)
+        img = renderer.draw("radiance", clip_from_world, width, height, cull)
     finally:
         if renderer is not None:
             renderer.release()
         if own:
             ctx.release()
     return np.where(np.isfinite(img), img, np.float32(0.0)).astype(np.float32)
+
+
+def render_sets_sheet(bake_data, *, camera=None, width: int = 320, height: int = 240, unlit_irradiance=0.0,
+                      back_faces: str = "black", ctx=None) -> tuple[np.ndarray, list]:
+    """A contact sheet of a bake's light sets: the base, then each set or door alone at weight 1.
+
+    Tiles are `render_preview` images of the same camera (see there for the
+    parameters), shaded with pages recombined by the GPU runtime
+    (`uberbake.runtime.bake_runtime.BakeRuntime`); labels are ``'base'`` and
+    ``'<name> (<kind>)'``. Returns (sheet (H', W', 3) float32 from `contact_sheet`,
+    labels). `UberBakeError` for a bake without sets.
+    """
+    from uberbake.runtime import glsl
+    from uberbake.runtime.bake_runtime import BakeRuntime
+
+    if getattr(bake_data, "sets", None) is None:
+        raise UberBakeError("sets sheet: this bake has no dynamic light sets or doors", file=bake_data.bake_path)
+    own = ctx is None
+    if own:
+        ctx = glsl.create_context()
+    tiles, labels = [], []
+    try:
+        with BakeRuntime(bake_data.bake_path, ctx=ctx, data=bake_data) as rt:
+            for s in [None] + list(rt.sets):
+                rt.set_weights({o.path: (1.0 if s is not None and o.index == s.index else 0.0) for o in rt.sets})
+                tiles.append(render_preview(bake_data, camera=camera, width=width, height=height,
+                                            pages=rt.pages(), unlit_irradiance=unlit_irradiance,
+                                            back_faces=back_faces, ctx=ctx))
+                labels.append("base" if s is None else f"{s.name} ({s.kind})")
+    finally:
+        if own:
+            ctx.release()
+    return contact_sheet(tiles, labels), labels
 
 
 # ---------------------------------------------------------------- images

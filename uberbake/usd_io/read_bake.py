@@ -187,3 +187,145 @@ def _asset_uv(assets_layer, mesh):
     values = np.asarray(vals.default, np.float32)
     indices = np.asarray(idx.default, np.int64)
     return values[indices[np.asarray(mesh.corner_fv)]]
+
+
+# ------------------------------------------------------------------ stored combinations (runtime)
+
+@dataclass(frozen=True)
+class StoredSet:
+    """One dynamic set or door of a light-set layer, in *set-id* order (``/LightSets/Set_<id>``).
+
+    index : its set id in the combination tables; path, name : the source prim's path and name;
+    kind : 'lightSet' | 'door'; default_weight : (3,) float64; receivers : (k,) int64 texels.
+    """
+
+    index: int
+    path: str
+    name: str
+    kind: str
+    default_weight: np.ndarray
+    receivers: np.ndarray
+
+
+@dataclass(frozen=True)
+class StoredCombinations:
+    """The run-time tables of a light-set layer, exactly as the bake wrote them.
+
+    combos : uberbake.bake.combinations.Combinations rebuilt from ``/LightSets/Combinations``
+        (no re-clustering); packed : (combos.n_value_rows, channels) float32 in ``pack_values``
+        layout; sets : list of StoredSet by set id; base : (n, channels) float32 base SH;
+        channels : floats per texel (3 x SH coefficients).
+    """
+
+    path: str
+    combos: object
+    packed: np.ndarray
+    sets: list
+    base: np.ndarray
+    channels: int
+
+
+def sets_layer_path(bake_data: BakeData) -> str | None:
+    """Absolute path of a bake's light-set layer (``OUT_sets.usdc``), None when it has no sets."""
+    name = bake_data.info.get("sets") if bake_data.info else None
+    if not name:
+        return None
+    return os.path.join(os.path.dirname(os.path.abspath(bake_data.bake_path)), name)
+
+
+def read_combinations(path: str) -> StoredCombinations:
+    """Read the combination tables of a light-set layer written by ``write._write_sets``.
+
+    Rebuilds ``Combinations(sets, receivers, offsets, n_receivers, n_sets, combination_of)``
+    from ``uberbake:sets`` + ``setOffsets``, ``receivers``, ``offsets`` and checks that the
+    tables are consistent (offsets, set ids in range and ascending, every affected receiver in
+    one combination, ``values`` of ``n_value_rows x channels`` floats, each set's receivers
+    equal to the union of its combinations' runs). Raises StageOpenError otherwise.
+    """
+    from pxr import Sdf
+
+    from uberbake.bake.combinations import Combinations
+    from uberbake.usd_io import schema as S
+
+    layer = Sdf.Layer.Find(path)
+    if layer is not None:
+        layer.Reload(force=True)
+    else:
+        layer = Sdf.Layer.FindOrOpen(path) if os.path.exists(path) else None
+    if layer is None:
+        raise StageOpenError("cannot open the light-set layer of this bake", file=path)
+    root = layer.GetPrimAtPath("/LightSets")
+    cs = layer.GetPrimAtPath("/LightSets/Combinations")
+    if root is None or cs is None:
+        raise StageOpenError("light-set layer lacks /LightSets/Combinations", file=path)
+
+    def get(spec, name, dtype=None):
+        a = spec.attributes.get(S.NS + name)
+        if a is None:
+            raise StageOpenError(f"light-set layer lacks {S.NS + name}", file=path, prim=str(spec.path))
+        v = a.default
+        return np.asarray(v, dtype) if dtype is not None else v
+
+    def bad(msg):
+        return StageOpenError(f"inconsistent combination tables: {msg}", file=path, prim=str(cs.path))
+
+    nch = int(get(root, "channels"))
+    base = get(root, "base:sh", np.float32)
+    if nch <= 0 or base.size % nch:
+        raise bad(f"base:sh has {base.size} floats, not a multiple of {nch} channels")
+    base = base.reshape(-1, nch)
+    n = base.shape[0]
+    sets = []
+    for child in root.nameChildren:
+        if child.name == "Combinations":
+            continue
+        if not child.name.startswith("Set_") or not child.name[4:].isdigit():
+            raise bad(f"unexpected prim {child.path}")
+        sets.append(StoredSet(
+            index=int(child.name[4:]), path=str(get(child, "source")), name=str(get(child, "name")),
+            kind=str(get(child, "kind")),
+            default_weight=np.asarray(get(child, "defaultWeight"), np.float64).reshape(-1)[:3] * np.ones(3),
+            receivers=get(child, "receivers", np.int64)))
+    sets.sort(key=lambda s: s.index)
+    if [s.index for s in sets] != list(range(len(sets))):
+        raise bad(f"set ids {[s.index for s in sets]} are not 0..{len(sets) - 1}")
+    n_sets = len(sets)
+    flat = get(cs, "sets", np.int64)
+    set_off = get(cs, "setOffsets", np.int64)
+    receivers = get(cs, "receivers", np.int64)
+    offsets = get(cs, "offsets", np.int64)
+    values = get(cs, "values", np.float32)
+    n_comb = offsets.size - 1
+    if n_comb < 0 or set_off.size != n_comb + 1 or offsets[0] != 0 or offsets[-1] != receivers.size \
+            or set_off[0] != 0 or set_off[-1] != flat.size:
+        raise bad("offset tables do not match their arrays")
+    if np.any(np.diff(offsets) <= 0) or np.any(np.diff(set_off) <= 0):
+        raise bad("empty combination or combination without sets")
+    if flat.size and (flat.min() < 0 or flat.max() >= n_sets):
+        raise bad("set id out of range")
+    if receivers.size and (receivers.min() < 0 or receivers.max() >= n):
+        raise bad("receiver index out of range")
+    combination_of = np.full(n, -1, np.int32)
+    comb_of_entry = np.repeat(np.arange(n_comb, dtype=np.int32), np.diff(offsets))
+    combination_of[receivers] = comb_of_entry
+    if np.unique(receivers).size != receivers.size:
+        raise bad("a receiver is in two combinations")
+    flat_l = flat.tolist()
+    combo_sets = [tuple(flat_l[set_off[c]:set_off[c + 1]]) for c in range(n_comb)]
+    if any(list(t) != sorted(set(t)) for t in combo_sets):
+        raise bad("set ids of a combination are not ascending and unique")
+    combos = Combinations(combo_sets, receivers.astype(np.int32), offsets.astype(np.int64), n, n_sets,
+                          combination_of)
+    if values.size != combos.n_value_rows * nch:
+        raise bad(f"values has {values.size} floats, expected {combos.n_value_rows} rows x {nch}")
+    # each set's receivers are exactly the union of the runs of the combinations holding it
+    counts = np.diff(offsets)
+    members = np.repeat(np.arange(n_comb), np.diff(set_off))
+    for s in sets:
+        cmb = members[flat == s.index]
+        got = np.sort(np.concatenate([receivers[offsets[c]:offsets[c] + counts[c]] for c in cmb])) \
+            if cmb.size else np.zeros(0, np.int64)
+        if not np.array_equal(got, np.sort(s.receivers)):
+            raise bad(f"set {s.index} ({s.path}) lists receivers its combinations do not hold")
+    return StoredCombinations(path=path, combos=combos, packed=values.reshape(-1, nch), sets=sets, base=base,
+                              channels=nch)
