@@ -40,6 +40,13 @@ class BaseContext:
     atlas: object = None
     sky: object = None
     base_lights: list = field(default_factory=list)
+    _regional: object = None
+
+    def regional(self) -> "RegionalTransport":
+        """The shared texel -> rays index, built on first use."""
+        if self._regional is None:
+            self._regional = RegionalTransport(self.transport)
+        return self._regional
 
 
 @dataclass
@@ -131,6 +138,95 @@ def select_receivers(lum: np.ndarray, threshold: float, max_dropped: float):
     return mask, thr, dropped
 
 
+class RegionalTransport:
+    """Bounces of a regional contribution through the base operator, touching only its region.
+
+    The base operator's rows are receivers (their gather rays); a contribution
+    whose outgoing light is non-zero on a few texels only reaches the receivers
+    whose rays hit those texels. A texel -> rays index (the operator transposed,
+    built once and shared by every set and door) finds them, so each bounce
+    costs the rays that see the region, not the whole level.
+    """
+
+    def __init__(self, transport):
+        self.t = transport
+        self.N = int(transport.n_rays)
+        self.BT = transport.B.T.tocsr()          # (n_texels + 1, n_rays_total)
+        self.nbytes = int(self.BT.data.nbytes + self.BT.indices.nbytes + self.BT.indptr.nbytes)
+
+    def rows_seeing(self, texels: np.ndarray) -> np.ndarray:
+        """Sorted receivers with at least one gather ray tapping one of ``texels``."""
+        if texels.size == 0:
+            return np.zeros(0, np.int64)
+        BT = self.BT
+        starts, ends = BT.indptr[texels], BT.indptr[texels + 1]
+        if int((ends - starts).sum()) == 0:
+            return np.zeros(0, np.int64)
+        idx = np.concatenate([BT.indices[a:b] for a, b in zip(starts, ends)]) if texels.size < 64 else \
+            BT[texels].indices
+        return np.unique(idx // self.N).astype(np.int64)
+
+    # above this fraction of all receivers the plain full product is cheaper
+    FULL_FRACTION = 0.25
+
+    def gather(self, rows: np.ndarray, L_out: np.ndarray, channels) -> np.ndarray:
+        """(len(rows), n_sel, 3): the operator applied to L_out for these receivers only."""
+        t, N = self.t, self.N
+        if rows.size > self.FULL_FRACTION * t.n_receivers:
+            return t.apply(L_out, channels)[rows]
+        L = np.zeros((t.n_texels + 1, 3), np.float32)
+        L[:-1] = L_out
+        w = t.ray_w[:, channels, :] if not isinstance(channels, int) else t.ray_w[:, channels:channels + 1, :]
+        out = np.empty((rows.size, w.shape[1], 3))
+        step = max(1, (1 << 18) // N)
+        for a in range(0, rows.size, step):
+            r = rows[a:a + step]
+            ray_rows = (r[:, None] * N + np.arange(N)[None, :]).ravel()
+            Lr = t.B[ray_rows] @ L
+            out[a:a + r.size] = np.matmul(w[r], Lr.reshape(r.size, N, 3))
+        return out
+
+    def solve(self, albedo, E0, *, max_bounces: int, tolerance: float, probe_bounces: int = 2):
+        """Series expansion of E0 (n, 3) (a contribution's own direct light; no transport sources).
+
+        Returns (E_total, E_probe (direct + probe_bounces bounces), L_out, bounces_done).
+        """
+        rho_pi = np.asarray(albedo, np.float64) / np.pi
+        total = np.array(E0, np.float64, copy=True)
+        probe = total.copy() if probe_bounces == 0 else None
+        bounce = total
+        so_far = float(total.sum())
+        done = 0
+        for k in range(int(max_bounces)):
+            L = rho_pi * bounce
+            supp = np.flatnonzero(np.any(L > 0, axis=1))
+            rows = self.rows_seeing(supp)
+            new = np.zeros_like(total)
+            if rows.size:
+                new[rows] = self.gather(rows, L, 0)[:, 0]
+            done += 1
+            total += new
+            bounce = new
+            if k + 1 == probe_bounces:
+                probe = total.copy()
+            e = float(new.sum())
+            if so_far <= 0 or e <= tolerance * so_far:
+                break
+            so_far += e
+        if probe is None:
+            probe = total.copy()
+        return total, probe, rho_pi * total, done
+
+    def project_sh(self, L_out, direct_sh):
+        """Incident-radiance SH = direct_sh + the operator's SH channels applied to L_out (regional)."""
+        out = np.array(direct_sh, np.float64, copy=True)
+        nc = self.t.n_channels - 1
+        rows = self.rows_seeing(np.flatnonzero(np.any(L_out > 0, axis=1)))
+        if rows.size:
+            out[rows, :nc] += self.gather(rows, L_out, slice(1, None))
+        return out
+
+
 def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> SetContribution:
     """Bake dynamic light set ``scene.light_sets[set_index]`` over the base context ``ctx``.
 
@@ -138,7 +234,6 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> Se
     seed_key : distinguishes this set's random stream (stable when other sets change).
     """
     from uberbake.bake.direct import direct_light
-    from uberbake.bake.transport import project_sh, solve_bounces
     from uberbake.encode import match_irradiance
 
     t0 = time.perf_counter()
@@ -172,16 +267,17 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> Se
             sh_acc[cand] = d.sh[:, :nc]
         rays += d.rays
     src = E_b + E_r
-    # where to store: direct + two bounces
-    probe = solve_bounces(ctx.transport, tex.albedo, src, max_bounces=min(2, settings.max_bounces),
-                          tolerance=0.0, sources=False)
-    lum = (probe.E_total - E_r) @ LUMA
+    # one regional series expansion gives both the "direct + two bounces" value
+    # that decides where the set is stored and the full solution that is stored
+    reg = ctx.regional()
+    E_tot, E_probe, L_out, done = reg.solve(tex.albedo, src, max_bounces=settings.max_bounces,
+                                            tolerance=settings.bounce_tolerance,
+                                            probe_bounces=min(2, settings.max_bounces))
+    lum = (E_probe - E_r) @ LUMA
     mask, thr, dropped = select_receivers(lum, ls.receiver_threshold, ls.max_dropped_energy)
-    # the stored values: every bounce
-    res = solve_bounces(ctx.transport, tex.albedo, src, max_bounces=settings.max_bounces,
-                        tolerance=settings.bounce_tolerance, sources=False)
-    E = np.maximum(res.E_total - E_r, 0.0)
-    sh = project_sh(ctx.transport, res.L_out, sh_b, sources=False)
+    E = np.maximum(E_tot - E_r, 0.0)
+    sh = reg.project_sh(L_out, sh_b)
+    res_bounces = done
     keep = np.flatnonzero(mask)
     sh_k = match_irradiance(sh[keep], tex.normal[keep].astype(np.float64), E[keep]) if keep.size else \
         np.zeros((0, nc, 3))
@@ -190,7 +286,7 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> Se
         sh=sh_k.astype(np.float32), default_weight=np.asarray(ls.default_weight, np.float64),
         threshold_used=thr, dropped_fraction=dropped, n_candidates=int(cand.size),
         energy=float((E @ LUMA).sum()), rays=rays, seconds=time.perf_counter() - t0,
-        stats={"bounces": int(res.bounces_done)})
+        stats={"bounces": int(res_bounces)})
 
 
 def combine(base_sh: np.ndarray, contributions, weights: dict | None = None) -> np.ndarray:
