@@ -2,8 +2,10 @@
 
 Evaluated the way the run time would: find the surface under the point (a
 short ray along -n, then +n), its lightmap texels (the triangle's atlas UVs),
-bilinear filter the encoded page, decode for the query normal. Points no
-baked storage covers answer 0 with source "none" — never NaN.
+bilinear filter the encoded page, decode for the query normal. Points off the
+lightmaps are answered by a local light grid that covers them, else by the
+global grid's volume; points nothing covers answer 0 with source "none" —
+never NaN.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from uberbake.errors import UberBakeError
 
 @dataclass(frozen=True)
 class SampleResult:
-    """irradiance : (n, 3) float64; source : (n,) str ('lightmap' | 'none')."""
+    """irradiance : (n, 3) float64; source : (n,) str ('lightmap' | 'localGrid' | 'globalGrid' | 'none')."""
 
     irradiance: np.ndarray
     source: np.ndarray
@@ -147,6 +149,11 @@ class Bake:
             n_surf = self._surface_normal(tri[ok], bary[ok])
             out[ok] = decode_channels(d.encoding, self.channel_names, vals, nq[ok], n_surf)
             src[ok] = "lightmap"
+        rest = ~ok
+        if rest.any() and d.probes is not None and not d.probes.empty:
+            from uberbake.probes.query import sample_probes
+
+            out[rest], src[rest] = sample_probes(d.probes, points[rest], nq[rest])
         out = np.where(np.isfinite(out), out, 0.0)
         return SampleResult(irradiance=out, source=src.astype(str))
 

@@ -208,6 +208,20 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     progress("bounces", 0, 1)
     res = solve_bounces(transport, texels.albedo, E_baked + E_rt, max_bounces=settings.max_bounces,
                         tolerance=settings.bounce_tolerance)
+    # Probe volumes (only when the stage asks for them): probes gather the texels'
+    # light; localGrid props feed their light back into the texel solve.
+    from uberbake.bake.probes_bake import bake_probes, needs_probes
+
+    probes = None
+    if needs_probes(scene):
+        probe_rng = np.random.default_rng(np.random.SeedSequence(settings.seed).spawn(3)[2])
+        probes = bake_probes(scene, settings, tracer=tracer, atlas=atlas, texels=texels, texel_L_out=res.L_out,
+                             lights_base=baked, lights_runtime=runtime, sky=sky, store_sky=not dome_runtime,
+                             rng=probe_rng, transport=transport, texel_direct_E=E_baked + E_rt,
+                             shadow_tracers=shadow_tracers, progress=progress)
+        if probes.texel_bounces is not None:
+            res = probes.texel_bounces
+            sh_baked = sh_baked + probes.texel_sh_corr[:, :nc]
     E = res.E_total - not_stored
     sh = project_sh(transport, res.L_out, sh_baked)
     if sky is not None and dome_runtime:
@@ -247,10 +261,14 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
         "seconds_base": float(t_base),
         "seconds_sets": float(t_sets),
     }
+    if probes is not None:
+        stats["probes"] = probes.stats
+        stats["llg_probes"] = int(sum(len(g.positions) for g, _, _ in probes.local))
+        stats["glg_probes"] = int(sum(len(g.positions) for g, _ in probes.global_))
     return dict(atlas=atlas, texels=texels, E=E, sh=base_sh, pages=pages, contributions=contributions,
                 rays_traced=int(tracer.rays_traced + rays), bounces_done=int(res.bounces_done),
                 per_bounce_energy=[float(e) for e in res.per_bounce_energy], stats=stats,
-                warnings=tuple(warnings), context=ctx)
+                warnings=tuple(warnings), context=ctx, probes=probes)
 
 
 def _shadow_tracers(scene, tracer, light_ids):

@@ -37,6 +37,7 @@ class BakeData:
     tri_page: np.ndarray
     tri_uv_px: np.ndarray
     sets: object = None
+    probes: object = None
 
 
 @dataclass(frozen=True)
@@ -135,8 +136,11 @@ def load_bake(bake_path: str) -> BakeData:
         tri_uv[m, :, 0] *= w
         tri_uv[m, :, 1] = (1.0 - tri_uv[m, :, 1]) * h
     sets = _read_sets(os.path.join(folder, info["sets"])) if info.get("sets") else None
+    from uberbake.usd_io.probes_io import read_probes
+
+    probes = read_probes(bake_path)
     return BakeData(bake_path=bake_path, stage_path=stage_path, info=info, scene=scene, encoding=encoding,
-                    pages=pages, tri_page=tri_page, tri_uv_px=tri_uv, sets=sets)
+                    pages=pages, tri_page=tri_page, tri_uv_px=tri_uv, sets=sets, probes=probes)
 
 
 def _read_sets(path: str) -> SetsData:

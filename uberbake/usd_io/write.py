@@ -149,6 +149,12 @@ def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = Fals
         _attr(res, S.NS + "pageSizes", Sdf.ValueTypeNames.Int2Array,
               Vt.Vec2iArray.FromNumpy(np.asarray(atlas.page_sizes, np.int32).reshape(-1, 2)))
 
+    probe_stats = {}
+    if result.get("probes") is not None:
+        from uberbake.usd_io.probes_io import author_probes
+
+        probe_stats = author_probes(layer, result["probes"], folder=folder, stem=stem)
+
     sets_path = None
     contributions = result.get("contributions") or []
     if contributions:
@@ -173,6 +179,7 @@ def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = Fals
         "assets": stem + "_assets.usda" if len(assets.rootPrims) else "",
         "sets": os.path.basename(sets_path) if sets_path else "",
         "stats": _stats(scene, result),
+        "probes": {k: v for k, v in probe_stats.items() if k != "path"},
     }
     layer.customLayerData = {"uberbake": info}
     layer.documentation = f"UberBake lightmap bake of {os.path.basename(scene.stage_path)}; sublayer over the level."
@@ -186,6 +193,11 @@ def write_bake(scene, settings, result: dict, out_path: str, *, lit: bool = Fals
     if sets_path:
         paths["sets"] = sets_path
     _atomic_export(layer, out_path)
+    if probe_stats.get("path"):
+        paths["probes"] = probe_stats["path"]
+    from uberbake.usd_io.probes_io import remove_stale_probe_files
+
+    remove_stale_probe_files(folder, stem, probe_stats.get("path"))
     if lit:
         lit_layer = Sdf.Layer.CreateAnonymous("lit.usda")
         # The asset UV layer is not sublayered here: it authors the *asset's* paths
