@@ -233,12 +233,6 @@ def test_micro_mesh_scaled_by_its_transform(tmp_path):
     _check_floor(res, tx, 1000)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "unwrap.unwrap_mesh/_xatlas_unwrap pass object-space points to xatlas unscaled; xatlas drops "
-    "faces below its fixed epsilons, so a lightmapped mesh <= 1e-4 units across raises BakeInputError "
-    "'xatlas produced 0 atlases of 0x0' and aborts the whole bake (the same triangle scaled by its "
-    "transform bakes). Fix: normalise points by the mesh extent before xatlas and scale texels_per_unit "
-    "by the same factor"))
 def test_micro_mesh_in_object_coordinates(tmp_path):
     """A separate lightmapped mesh whose points are 1e-6 units apart bakes; the floor is unchanged."""
     def build(st, m):
@@ -564,14 +558,6 @@ def test_probes_exactly_on_faces_see_the_room():
     _furnace_probe_check(np.concatenate([room_faces, box_pts]))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "global_grid.push_out_of_geometry: a probe exactly on an edge or corner of a closed room's walls "
-    "self-hits the wall it sits on at t~0 (a back-face hit), is declared inside and moved along that "
-    "ray by margin, which crosses the adjacent wall: it lands outside the room, passes the re-test "
-    "(< 25% back faces seen from outside an edge) and is kept, seeing E = 0 in every direction "
-    "(e.g. (0,4,4), (4,0,2) in a 4^3 room). Fix: ignore hits with t < tracer.epsilon(p), or move "
-    "along the mean inward normal of the faces within epsilon, and drop moved probes that see "
-    "mostly misses/back faces"))
 def test_probes_exactly_on_room_edges_and_corners_see_the_room():
     """Probes exactly on the 12 edges and 8 corners of a closed emitting room see the furnace after
     push_out_of_geometry (or are dropped)."""

@@ -119,7 +119,15 @@ def unwrap_mesh(points: np.ndarray, triangles: np.ndarray, texels_per_unit: floa
     per object unit at the reference scale; padding : texels between charts.
     Raises BakeInputError naming ``path`` when the mesh cannot be unwrapped.
     """
-    p32 = np.ascontiguousarray(points, np.float32)
+    # xatlas has fixed epsilons: hand it the mesh at unit size (centred, so float32
+    # keeps its precision far from the origin too) with the density scaled to match.
+    pts = np.asarray(points, np.float64)
+    lo, hi = (pts.min(0), pts.max(0)) if len(pts) else (np.zeros(3), np.ones(3))
+    extent = float(np.max(hi - lo))
+    if not extent > 0:
+        raise BakeInputError("mesh has zero extent; it cannot be unwrapped for its lightmap", prim=path)
+    p32 = np.ascontiguousarray((pts - 0.5 * (lo + hi)) / extent, np.float32)
+    texels_per_unit = float(texels_per_unit) * extent
     t32 = np.ascontiguousarray(triangles, np.uint32)
     file = None
     if cache_dir:

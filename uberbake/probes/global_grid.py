@@ -119,19 +119,40 @@ def push_out_of_geometry(tracer, positions: np.ndarray, rng: np.random.Generator
         o = np.repeat(pos[idx], n_rays, axis=0)
         d = d.reshape(-1, 3)
         h = tracer.intersect(o, d)
-        back = h.hit & (np.einsum("ij,ij->i", d, h.ng.astype(np.float64)) > 0)
+        ng = h.ng.astype(np.float64)
+        facing_away = h.hit & (np.einsum("ij,ij->i", d, ng) > 0)
+        # a probe lying exactly on a surface (a wall, an edge, a corner) touches the
+        # surfaces it sits on at t ~ 0; those hits are handled by stepping off them
+        near = h.t.astype(np.float64) <= 4.0 * tracer.epsilon(o)
+        back = facing_away & ~near
         frac = back.reshape(idx.size, n_rays).mean(1)
         t = np.where(back, h.t.astype(np.float64), np.inf).reshape(idx.size, n_rays)
         j = np.argmin(t, axis=1)
-        return frac > backface_fraction, t[np.arange(idx.size), j], d.reshape(idx.size, n_rays, 3)[np.arange(idx.size), j]
+        nb = facing_away & near
+        nrm = ng / np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-30)
+        push = (nrm * nb[:, None]).reshape(idx.size, n_rays, 3).sum(1)
+        return (frac > backface_fraction, t[np.arange(idx.size), j],
+                d.reshape(idx.size, n_rays, 3)[np.arange(idx.size), j], push)
 
     idx = np.arange(p)
-    inside, t, d = test(idx)
+    # 1. probes on surfaces step off them, to the front side of every surface they touch
+    for _ in range(3):
+        _, _, _, push = test(idx)
+        on = np.linalg.norm(push, axis=1) > 0
+        if not on.any():
+            break
+        step = push[on] / np.linalg.norm(push[on], axis=1, keepdims=True)
+        pos[idx[on]] += step * margin
+        moved[idx[on]] = True
+        idx = idx[on]
+    # 2. probes inside solid geometry move past the nearest back face, or are dropped
+    idx = np.arange(p)
+    inside, t, d, _ = test(idx)
     ins = idx[inside]
     if ins.size:
         pos[ins] = pos[ins] + d[inside] * (t[inside] + margin)[:, None]
         moved[ins] = True
-        still, _, _ = test(ins)
+        still, _, _, _ = test(ins)
         keep[ins[still]] = False
     return pos, keep, moved
 
