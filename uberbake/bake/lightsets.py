@@ -25,6 +25,7 @@ import numpy as np
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 CULL = 1e-6
+VIS_RAYS = 8       # rays per receiver and light of the visibility pre-pass
 
 
 @dataclass
@@ -111,6 +112,46 @@ def irradiance_bound(light, points: np.ndarray) -> np.ndarray:
     d = np.linalg.norm(points - centre, axis=1)
     gap = np.maximum(d - r, 1e-12)
     return L * np.minimum(2 * np.pi, area / (gap * gap))
+
+
+def _light_centre_radius(light):
+    M = np.asarray(light.world_from_light, np.float64)
+    scale = float(np.max(np.linalg.norm(M[:3, :3], axis=1)))
+    if light.kind == "rect":
+        r = 0.5 * np.hypot(light.width, light.height)
+    elif light.kind in ("disk", "sphere"):
+        r = light.radius
+    else:
+        r = np.hypot(light.radius, 0.5 * light.length)
+    return M[3, :3], float(r) * scale
+
+
+def visible_candidates(light, tracer, points, normals, rng) -> np.ndarray:
+    """(n,) bool: receivers from which some of VIS_RAYS rays to the light's bounding
+    sphere arrive unblocked, or that lie within it. A cheap conservative pre-pass:
+    receivers it rejects are fully shadowed from the whole sphere at these samples.
+    Distant and dome lights: everything."""
+    n = points.shape[0]
+    if light.kind in ("distant", "dome") or n == 0:
+        return np.ones(n, bool)
+    c, r = _light_centre_radius(light)
+    k = VIS_RAYS
+    u = rng.normal(size=(n, k, 3))
+    u /= np.maximum(np.linalg.norm(u, axis=2, keepdims=True), 1e-12)
+    u[:, 0] = 0.0                                        # one ray to the centre
+    target = c[None, None, :] + 0.9 * r * u              # points inside the sphere
+    o = tracer.offset(points, normals)
+    v = target - o[:, None, :]
+    dist = np.linalg.norm(v, axis=2)
+    d = v / np.maximum(dist[..., None], 1e-30)
+    facing = np.einsum("nkj,nj->nk", d, normals) > -1e-3
+    occ = np.ones((n, k), bool)
+    sel = facing.ravel()
+    if sel.any():
+        occ.ravel()[sel] = tracer.occluded(np.repeat(o, k, axis=0)[sel], d.reshape(-1, 3)[sel],
+                                           (dist.ravel() * (1 - 1e-4))[sel])
+    inside = np.linalg.norm(points - c, axis=1) <= 2 * r
+    return (~occ).any(axis=1) | inside
 
 
 def select_receivers(lum: np.ndarray, threshold: float, max_dropped: float):
@@ -245,16 +286,27 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> Se
     runtime = [i for i in ids if scene.lights[i].direct != "baked"]
     rng = np.random.default_rng(np.random.SeedSequence(settings.seed, spawn_key=(7, seed_key)))
 
+    # receivers the set's lights can reach: an unoccluded bound, then a few rays
     bound = np.zeros(n)
     for i in ids:
         bound += irradiance_bound(scene.lights[i], tex.position)
     cand = np.flatnonzero(bound > CULL * bound.max()) if bound.max() > 0 else np.zeros(0, np.int64)
+    if cand.size:
+        seen = np.zeros(cand.size, bool)
+        for i in ids:
+            tracer = ctx.shadow_tracers.get(i, ctx.tracer)
+            seen |= visible_candidates(scene.lights[i], tracer, tex.position[cand],
+                                       tex.geo_normal[cand].astype(np.float64), rng)
+        vis_rays = int(cand.size) * VIS_RAYS * len(ids)
+        cand = cand[seen]
+    else:
+        vis_rays = 0
 
     nc = (settings.sh_order + 1) ** 2
     E_b = np.zeros((n, 3))
     sh_b = np.zeros((n, nc, 3))
     E_r = np.zeros((n, 3))
-    rays = 0
+    rays = vis_rays
     for group, E_acc, sh_acc in ((baked, E_b, sh_b), (runtime, E_r, None)):
         if not group or cand.size == 0:
             continue
@@ -311,3 +363,33 @@ def resolve_weight(c, weights):
             if key in weights:
                 return np.asarray(weights[key], np.float64).reshape(-1)[:3] * np.ones(3)
     return np.asarray(c.default_weight, np.float64).reshape(-1)[:3] * np.ones(3)
+
+
+DOOR_MAX_DROPPED = 0.01
+
+
+def door_contribution(scene, door_index: int, door_base, settings) -> SetContribution:
+    """Bake door ``door_index`` (docs/doors.md) and store it like a light set.
+
+    The door's weight at run time is its opening amount (0 closed, 1 open); its
+    default weight is ``uberbake:defaultOpening``.
+    """
+    from uberbake.bake.doors import bake_door
+    from uberbake.encode import match_irradiance
+
+    t0 = time.perf_counter()
+    door = scene.doors[door_index]
+    rng = np.random.default_rng(np.random.SeedSequence(settings.seed, spawn_key=(11, door_index)))
+    dc = bake_door(scene, door_index, base=door_base, settings=settings, rng=rng)
+    tex = door_base.texels
+    E = np.maximum(np.nan_to_num(np.asarray(dc.E, np.float64)), 0.0)
+    mask, thr, dropped = select_receivers(E @ LUMA, door.receiver_threshold, DOOR_MAX_DROPPED)
+    keep = np.asarray(dc.receivers, np.int64)[mask]
+    sh = np.asarray(dc.sh, np.float64)[mask]
+    sh = match_irradiance(sh, tex.normal[keep].astype(np.float64), E[mask]) if keep.size else sh
+    rays = int(dc.stats.get("rays", 0))
+    return SetContribution(
+        kind="door", path=door.path, name=door.name, receivers=keep, E=E[mask], sh=sh.astype(np.float32),
+        default_weight=np.full(3, float(door.default_opening)), threshold_used=thr, dropped_fraction=dropped,
+        n_candidates=int(len(dc.receivers)), energy=float((E @ LUMA).sum()), rays=rays,
+        seconds=time.perf_counter() - t0, stats=dict(dc.stats))

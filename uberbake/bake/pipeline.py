@@ -247,6 +247,22 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
         rays += c.rays
     if dynamic_sets:
         progress("light sets", len(dynamic_sets), len(dynamic_sets))
+
+    # Doors: the light flowing through each opening (all other doors closed).
+    if scene.doors:
+        from uberbake.bake.doors import DoorBase
+        from uberbake.bake.lightsets import door_contribution
+
+        dbase = DoorBase(tracer_closed=tracer, atlas=atlas, texels=texels, transport=transport,
+                         base_L_out=res.L_out, light_ids=tuple(baked), runtime_light_ids=tuple(runtime),
+                         sky=sky, sky_stored=not dome_runtime, shadow_tracers=shadow_tracers)
+        for k in range(len(scene.doors)):
+            progress("doors", k, len(scene.doors))
+            c = door_contribution(scene, k, dbase, settings)
+            finite_or_raise(f"door {c.path}", c.sh)
+            contributions.append(c)
+            rays += c.rays
+        progress("doors", len(scene.doors), len(scene.doors))
     t_sets = time.perf_counter() - t_sets0
 
     progress("encode", 0, 1)

@@ -1,0 +1,276 @@
+"""Door sets (uberbake.bake.doors): S_door = L(open) - L(closed), with path guiding.
+
+The scene: two closed box rooms side by side, z up. Room A (x in [0, 2]) has grey
+walls (albedo 0.5) and no light; room B (x in [2.1, 4.1]) has black emissive walls
+(Le = 1, albedo 0). The 0.1 m shared wall has a doorway y in [0.6, 1.4],
+z in [0.4, 1.6] lined with black jambs and plugged by a black leaf (receive none,
+so it reflects nothing in the closed state, as the door assumptions say). The
+light through the door is then exactly the emission seen through the doorway
+tunnel: E = Le * (Lambert polygon factor of the visible aperture), and
+``bake_scene`` of the open scene (leaf not casting) minus the closed one gives
+an independent brute-force estimate with the same texels and gather rays.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from scene_builders import make_mesh, material, scene_from_meshes
+from uberbake.bake.doors import DoorBase, bake_door, prepare_base, swung_leaf
+from uberbake.scene import Door
+from uberbake.settings import BakeSettings
+
+DOOR_LO = np.array([2.0, 0.6, 0.4])
+DOOR_HI = np.array([2.1, 1.4, 1.6])
+
+
+def _quads(corners_list):
+    """Quads (4 corners each, counter-clockwise seen from the front) -> points, triangles."""
+    pts, tris = [], []
+    for c in corners_list:
+        b = len(pts)
+        pts += list(c)
+        tris += [[b, b + 1, b + 2], [b, b + 2, b + 3]]
+    return np.array(pts, np.float64), np.array(tris, np.int32)
+
+
+def _room(x0, x1, skip_wall):
+    """Inward-facing box room x in [x0, x1], y, z in [0, 2], minus the wall at x = skip_wall."""
+    y0, y1, z0, z1 = 0.0, 2.0, 0.0, 2.0
+    q = [
+        [(x0, y0, z0), (x0, y1, z0), (x1, y1, z0), (x1, y0, z0)],       # floor, +z
+        [(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)],       # ceiling, -z
+        [(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)],       # y = 0, +y
+        [(x0, y1, z0), (x0, y1, z1), (x1, y1, z1), (x1, y1, z0)],       # y = 2, -y
+    ]
+    if skip_wall != x0:
+        q.append([(x0, y0, z0), (x0, y0, z1), (x0, y1, z1), (x0, y1, z0)])   # x = x0, +x
+    if skip_wall != x1:
+        q.append([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)])   # x = x1, -x
+    return _quads([c[::-1] for c in q])     # the corners above wind outward: reverse them
+
+
+def _wall_with_hole(x, facing):
+    """The plane x with the doorway cut out, facing +x or -x (4 quads)."""
+    (y0, z0), (y1, z1) = (0.0, 0.0), (2.0, 2.0)
+    a, b = DOOR_LO[1:], DOOR_HI[1:]
+    rects = [(y0, z0, y1, a[1]), (y0, b[1], y1, z1), (y0, a[1], a[0], b[1]), (b[0], a[1], y1, b[1])]
+    q = []
+    for ya, za, yb, zb in rects:
+        c = [(x, ya, za), (x, yb, za), (x, yb, zb), (x, ya, zb)]     # faces +x
+        q.append(c if facing > 0 else c[::-1])
+    return _quads(q)
+
+
+def _jambs():
+    x0, x1 = DOOR_LO[0], DOOR_HI[0]
+    (ya, za), (yb, zb) = DOOR_LO[1:], DOOR_HI[1:]
+    q = [
+        [(x0, ya, za), (x1, ya, za), (x1, yb, za), (x0, yb, za)],       # bottom, +z
+        [(x0, ya, zb), (x0, yb, zb), (x1, yb, zb), (x1, ya, zb)],       # top, -z
+        [(x0, ya, za), (x0, ya, zb), (x1, ya, zb), (x1, ya, za)],       # side y = ya, +y
+        [(x0, yb, za), (x1, yb, za), (x1, yb, zb), (x0, yb, zb)],       # side y = yb, -y
+    ]
+    return _quads(q)
+
+
+def _leaf_box():
+    lo, hi = DOOR_LO, DOOR_HI
+    q = []
+    for axis in range(3):
+        for side in (0, 1):
+            u, v = (axis + 1) % 3, (axis + 2) % 3
+            if side == 0:
+                u, v = v, u
+            c = lo.copy()
+            c[axis] = hi[axis] if side else lo[axis]
+            du = np.zeros(3); du[u] = hi[u] - lo[u]
+            dv = np.zeros(3); dv[v] = hi[v] - lo[v]
+            q.append([c, c + du, c + du + dv, c + dv])
+    return _quads(q)
+
+
+def two_rooms(*, open_door=False, pillar=False, emission=1.0, light_in_a=False):
+    """The test scene (see module docstring). ``open_door``: the leaf casts no shadow."""
+    grey = material("/Looks/Grey", diffuse=(0.5, 0.5, 0.5))
+    glow = material("/Looks/Glow", diffuse=(0.0, 0.0, 0.0), emissive=(emission, 0.8 * emission, 0.6 * emission))
+    black = material("/Looks/Black", diffuse=(0.0, 0.0, 0.0))
+    meshes = [
+        make_mesh("/A/Room", *_room(0.0, 2.0, 2.0), material=0),
+        make_mesh("/A/Wall", *_wall_with_hole(2.0, -1), material=0),
+        make_mesh("/B/Room", *_room(2.1, 4.1, 2.1), material=1),
+        make_mesh("/B/Wall", *_wall_with_hole(2.1, +1), material=1),
+        make_mesh("/Door/Jambs", *_jambs(), material=2),
+    ]
+    if pillar:
+        from scene_builders import box
+        meshes.append(make_mesh("/A/Pillar", *box((0.9, 0.5, 0.0), (1.1, 1.5, 2.0)), material=0))
+    leaf_index = len(meshes)
+    meshes.append(make_mesh("/Door/Leaf", *_leaf_box(), material=2, receive="none",
+                            casts_shadows=not open_door))
+    lights = ()
+    if light_in_a:
+        from uberbake.scene import Light
+        m = np.eye(4)
+        m[3, :3] = (0.6, 1.0, 1.2)
+        lights = (Light(path="/A/Bulb", kind="sphere", world_from_light=m, radiance=np.array([40.0, 40.0, 40.0]),
+                        radius=0.05, direct="baked"),)
+    scene = scene_from_meshes(meshes, materials=[grey, glow, black], lights=lights)
+    door = Door(path="/Door", name="Door", leaf_meshes=(leaf_index,), opening_min=DOOR_LO.copy(),
+                opening_max=DOOR_HI.copy(), world_from_door=np.eye(4), opening_local_min=DOOR_LO.copy(),
+                opening_local_max=DOOR_HI.copy(), default_opening=0.0, receiver_threshold=1e-3)
+    return dataclasses.replace(scene, doors=(door,))
+
+
+def visible_aperture(p):
+    """The doorway as seen through the 0.1 m tunnel from p in room A: the aperture at
+    x = 2 intersected with the one at x = 2.1 projected onto x = 2 from p (the black
+    jambs hide the rest). Returns (4, 3) corners."""
+    sc = (DOOR_LO[0] - p[0]) / (DOOR_HI[0] - p[0])
+    lo = np.maximum(DOOR_LO[1:], p[1:] + (DOOR_LO[1:] - p[1:]) * sc)
+    hi = np.minimum(DOOR_HI[1:], p[1:] + (DOOR_HI[1:] - p[1:]) * sc)
+    x = DOOR_LO[0]
+    return np.array([[x, lo[0], lo[1]], [x, hi[0], lo[1]], [x, hi[0], hi[1]], [x, lo[0], hi[1]]])
+
+
+def lambert_polygon(p, n, verts):
+    """E/L of a polygon fully above the horizon of (p, n) (Lambert's formula)."""
+    v = verts - p
+    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    w = np.roll(v, -1, axis=0)
+    theta = np.arccos(np.clip((v * w).sum(1), -1, 1))
+    g = np.cross(v, w)
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    return abs(0.5 * (theta * (g @ n)).sum())
+
+
+SETTINGS = BakeSettings.from_preset("draft", texels_per_metre=6.0, gather_samples=64, light_samples=16,
+                                    max_bounces=0)
+GLOW = np.array([1.0, 0.8, 0.6])
+
+
+@pytest.fixture(scope="module")
+def closed():
+    scene = two_rooms()
+    base = prepare_base(scene, SETTINGS, rng=np.random.default_rng(5))
+    return scene, base
+
+
+def _in_room_a_facing_door(tex):
+    p, n = tex.position, tex.normal
+    return (p[:, 0] < 1.99) & (np.einsum("ij,j->i", n, [1.0, 0, 0]) > 0.5)
+
+
+def test_direct_matches_closed_form_and_brute_force(closed):
+    scene, base = closed
+    k = 256
+    c = bake_door(scene, 0, base=base, settings=SETTINGS, rng=np.random.default_rng(1), n_direct=k)
+    tex = base.texels
+    E = np.zeros((tex.n, 3))
+    E[c.receivers] = c.E
+    # closed form: Le x Lambert factor of the aperture, for room-A back-wall texels
+    sel = np.flatnonzero(_in_room_a_facing_door(tex) & tex.valid)
+    assert sel.size > 20
+    want = np.array([lambert_polygon(tex.position[i], tex.normal[i].astype(np.float64),
+                                     visible_aperture(tex.position[i])) for i in sel])
+    got = E[sel] / GLOW
+    # per-sample X = Le cos/pdf <= Le * Omega (uniform solid-angle sampling): sigma <= Omega/sqrt(k)
+    from uberbake.bake.doors import _box_faces, _box_solid_angles, door_sampling_box
+    lo, hi = door_sampling_box(scene, scene.doors[0])
+    omega = _box_solid_angles(tex.position[sel], _box_faces(lo, hi), lo, hi).sum(1)
+    sigma = omega / np.sqrt(k)
+    z = (got[:, 0] - want) / sigma
+    assert np.abs(z).max() < 5.0, np.abs(z).max()
+    np.testing.assert_allclose(got[:, 0].sum(), want.sum(), rtol=6 * np.sqrt((sigma ** 2).sum()) / want.sum())
+    # independent brute force: bake_scene(open) - bake_scene(closed), same seed and texels
+    from uberbake.bake.pipeline import bake_scene
+    st = dataclasses.replace(SETTINGS, gather_samples=1024)
+    r_c = bake_scene(scene, st)
+    r_o = bake_scene(two_rooms(open_door=True), st)
+    assert r_c["texels"].n == r_o["texels"].n == tex.n
+    np.testing.assert_allclose(r_c["texels"].position, tex.position)
+    brute = (r_o["E"] - r_c["E"])[sel] / GLOW
+    # gather rays: X = Le cos/pdf with pdf >= 0.75 cos/pi: |X| <= 4/3 pi Le -> sigma <= sqrt(4/3 pi E / N)
+    sig_b = np.sqrt(4.0 / 3.0 * np.pi * np.maximum(want, 1e-3) / st.gather_samples)
+    zb = (brute[:, 0] - got[:, 0]) / np.sqrt(sig_b ** 2 + sigma ** 2)
+    assert np.abs(zb).max() < 5.0, np.abs(zb).max()
+    assert abs(brute[:, 0].sum() - got[:, 0].sum()) < 5 * np.sqrt((sig_b ** 2 + sigma ** 2).sum())
+
+
+def test_receivers_that_cannot_see_the_opening_get_nothing():
+    scene = two_rooms(pillar=True)
+    base = prepare_base(scene, SETTINGS, rng=np.random.default_rng(2))
+    c = bake_door(scene, 0, base=base, settings=SETTINGS, rng=np.random.default_rng(3), n_direct=64)
+    tex = base.texels
+    E = np.zeros((tex.n, 3))
+    E[c.receivers] = c.E
+    p = tex.position
+    back = (p[:, 0] < 1e-3) & (tex.normal[:, 0] > 0.5)
+    hidden = back & (np.abs(p[:, 1] - 1.0) < 0.15) & (p[:, 2] > 0.5) & (p[:, 2] < 1.5)
+    seen = back & ((p[:, 1] < 0.3) | (p[:, 1] > 1.7)) & (p[:, 2] > 0.6) & (p[:, 2] < 1.4)
+    assert hidden.sum() >= 2 and seen.sum() >= 2
+    assert np.all(E[hidden] == 0.0)
+    assert np.all(E[seen][:, 0] > 0.0)
+    # the shared wall's own texels (opening in their plane) and room B (sees only dark room A)
+    shared = (np.abs(p[:, 0] - 2.0) < 1e-3) & (tex.normal[:, 0] < -0.5)
+    assert np.all(E[shared] == 0.0)
+    assert np.all(E[p[:, 0] > 2.11] == 0.0)
+
+
+def test_positive_finite_and_linear_in_the_sources():
+    st = dataclasses.replace(SETTINGS, max_bounces=2)
+    out = []
+    for scale in (1.0, 3.0):
+        scene = two_rooms(emission=scale, light_in_a=True)
+        base = prepare_base(scene, st, rng=np.random.default_rng(7))
+        c = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(8), n_direct=32, n_gather=32)
+        assert np.all(np.isfinite(c.E)) and np.all(np.isfinite(c.sh))
+        assert np.all(c.E >= 0.0) and c.E.shape == (c.receivers.size, 3)
+        assert c.sh.shape == (c.receivers.size, 4, 3)
+        assert np.all(np.diff(c.receivers) > 0)
+        out.append(c)
+    a, b = out
+    # the light in room A reaches room B through the door: those receivers carry light
+    assert a.stats["energy_direct"] > 0 and a.stats["energy_bounce"] > 0
+    # only the emission scales; the light does not: S(3) - S(1) = 2 x (emission part of S(1)),
+    # checked through a third bake with the light alone
+    scene = two_rooms(emission=0.0, light_in_a=True)
+    base = prepare_base(scene, st, rng=np.random.default_rng(7))
+    c0 = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(8), n_direct=32, n_gather=32)
+    n = base.texels.n
+    full = []
+    for c in (a, b, c0):
+        E = np.zeros((n, 3))
+        E[c.receivers] = c.E
+        full.append(E)
+    Ea, Eb, E0 = full
+    np.testing.assert_allclose(Eb - E0, 3.0 * (Ea - E0), rtol=1e-6, atol=1e-9)
+
+
+def test_guided_and_unguided_agree():
+    st = dataclasses.replace(SETTINGS, max_bounces=1)
+    scene = two_rooms()
+    base = prepare_base(scene, st, rng=np.random.default_rng(11))
+    res = {True: [], False: []}
+    for guided in (True, False):
+        for seed in range(4):
+            c = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(100 + seed), guided=guided,
+                          n_direct=16, n_gather=32)
+            res[guided].append(c.stats["energy_bounce"])
+    g, u = np.array(res[True]), np.array(res[False])
+    se = np.sqrt(g.var(ddof=1) / g.size + u.var(ddof=1) / u.size)
+    assert abs(g.mean() - u.mean()) < 5 * se + 1e-3 * u.mean(), (g, u)
+
+
+def test_leak_blockers_only_remove_light(closed):
+    scene, base = closed
+    st = dataclasses.replace(SETTINGS, max_bounces=1)
+    kw = dict(base=base, settings=st, n_direct=32, n_gather=16)
+    a = bake_door(scene, 0, rng=np.random.default_rng(4), **kw)
+    leaf = swung_leaf(scene, scene.doors[0], 90.0)
+    assert leaf.shape == (12, 3, 3)
+    b = bake_door(scene, 0, rng=np.random.default_rng(4), extra_blockers=leaf, **kw)
+    assert b.stats["energy_direct"] <= a.stats["energy_direct"] + 1e-12
+    assert isinstance(base, DoorBase)

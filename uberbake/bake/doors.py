@@ -1,0 +1,934 @@
+"""Door light sets: the light that flows through a door's opening, with path guiding.
+
+DESIGN.md section 5; docs/doors.md has the derivation, the assumptions and the
+measured figures. A door is a dynamic set whose weight is its opening amount:
+
+    L = L_B + w * S_door,   w in [0, 1]
+
+with the base L_B baked with every door closed (leaf geometry present) and every
+dynamic light set off. Assumptions (the paper's):
+
+* S_door = L(open) - L(closed) over the base's sources (base lights, emission,
+  sky). Light bouncing off the *closed* leaf is ignored (it is not subtracted),
+  so a path contributes exactly when its closed-state segment is blocked by the
+  leaf; the *open* state has no leaf at all (the open leaf's shadow leaks, see
+  ``extra_blockers`` to measure it). Every other door stays closed.
+* Only the closed and the fully opened states are baked; w is linear.
+
+Components of S_door at a texel receiver:
+
+1. **Direct through the door.** Directions are sampled uniformly in solid angle
+   over the door's sampling box (opening box united with the leaf's bounds:
+   every face the receiver sees from outside, or from inside when the receiver
+   lies in the box, is picked in proportion to its solid angle, then sampled
+   with spherical-rectangle sampling). A ray counts only when its closed-state
+   closest hit is a leaf triangle; it is then traced again with the OPEN tracer
+   and carries what lies beyond: the base solution's outgoing radiance at the
+   hit (bilinear texel taps of ``base_L_out``) plus the hit surface's emission,
+   or the sky on escape. The base lights' direct light through the door is
+   ``direct_light(open) - direct_light(closed)`` with identical random streams:
+   the two estimates share every sample and differ exactly by the shadow rays
+   that only the leaf blocks, so the difference is >= 0 and carries no extra
+   variance from the shared samples.
+2. **One bounce, guided.** Door-lit texels reflect ``albedo/pi * E1``; receivers
+   gather it with the OPEN tracer. Guided gathering draws part of each
+   receiver's rays toward clusters of *shadow photons*: photons leave the
+   opening's faces along directions weighted by the radiance flowing through
+   (backward rays into the opening: the same closed-leaf/open-trace rule as 1,
+   plus the base lights' open-minus-closed irradiance at the photon origins,
+   sent along the direction from the light), land on texels, and are binned
+   into clusters (voxel cell x dominant normal axis) of reflected flux. A
+   receiver's guide aims at the opening itself with the share of cluster score
+   lying on the other side of the opening's plane, at cones around its best
+   same-side clusters (score ~ flux_c cos / d^2) with ``cluster_share``, and at
+   the hemisphere otherwise; all rays are weighted by the multi-sample balance heuristic
+   1 / (N_h p_h + N_g p_g) with the defensive hemisphere mixture p_h (> 0 over
+   the hemisphere), so the estimator is unbiased whatever the guide.
+3. **Further bounces** (``settings.max_bounces - 1`` of them) through the base
+   transport operator (closed-door gather rays: documented approximation),
+   with the leaf texels' light zeroed, restricted to the door's receivers.
+
+Random numbers come from the ``rng`` argument only (seeds for each stage are
+drawn from it up front). Kernels are vectorised over rays; the only Python
+loops run over chunks, box faces, clusters or lights.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from uberbake import sampling
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+_CHUNK_RAYS = 1 << 18            # rays per traced batch
+_GUIDE_EVAL = 1 << 23            # rays x clusters per guide-pdf block
+_MIN_SPHERICAL = 1e-4            # faces with smaller solid angle use area sampling
+MAX_CLUSTERS = 64
+
+__all__ = ["DoorBase", "DoorContribution", "bake_door", "prepare_base", "base_light_ids",
+           "door_sampling_box", "swung_leaf"]
+
+
+def _noop(*_a, **_k):
+    pass
+
+
+# -- data -------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class DoorBase:
+    """What a door bake needs from the base bake (all doors closed, dynamic sets off).
+
+    tracer_closed : RayTracer over the shadow-casting triangles, leaves included.
+    atlas, texels : receivers.Atlas / receivers.Texels of the base bake.
+    transport : transport.Transport of the base gather rays (texel receivers).
+    base_L_out : (n_texels, 3) float64 base outgoing reflected radiance (BounceResult.L_out).
+    light_ids : non-dome base lights whose direct light is baked (shadow-ray sampled).
+    runtime_light_ids : non-dome base lights with direct = runtime: their light
+        through the door bounces but its direct part is not stored.
+    sky : callable ``sky(dirs (m,3)) -> (m,3)`` radiance of escaping rays, or None.
+    sky_stored : False when the dome's direct light is run time (then only its
+        bounces through the door are stored).
+    shadow_tracers : {light id: RayTracer} closed-state tracers of lights with a
+        shadow link (the open ones are derived per door).
+    """
+
+    tracer_closed: object
+    atlas: object
+    texels: object
+    transport: object
+    base_L_out: np.ndarray
+    light_ids: tuple = ()
+    runtime_light_ids: tuple = ()
+    sky: Callable | None = None
+    sky_stored: bool = True
+    shadow_tracers: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class DoorContribution:
+    """A door's sparse contribution S_door (stored where non-zero).
+
+    receivers : (k,) int64 texel indices, increasing.
+    E : (k, 3) float64 irradiance along the texel normal (>= 0, finite).
+    sh : (k, nc, 3) float64 incident-radiance SH, world directions, coefficient
+        order [Y00, Y1-1 (y), Y10 (z), Y11 (x), (band 2)], as the pipeline.
+    stats : dict: rays (total traced), rays_direct, rays_lights, rays_photons,
+        rays_gather, n_direct_receivers, n_bounce_receivers, n_photons_landed,
+        n_clusters, energy_direct / energy_bounce / energy_further (luminance sums
+        of the stored components), energy_dropped_further (bounces >= 2 landing
+        outside the receivers), t_* seconds.
+    """
+
+    receivers: np.ndarray
+    E: np.ndarray
+    sh: np.ndarray
+    stats: dict
+
+
+# -- helpers ------------------------------------------------------------------------------
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _seed(rng: np.random.Generator) -> int:
+    return int(rng.integers(0, 2**63 - 1))
+
+
+def base_light_ids(scene) -> tuple[tuple, tuple]:
+    """(baked, runtime) non-dome lights that belong to the base: in no dynamic light set."""
+    dyn = set()
+    for ls in scene.light_sets:
+        if ls.dynamic:
+            dyn.update(int(i) for i in ls.lights)
+    baked, runtime = [], []
+    for i, l in enumerate(scene.lights):
+        if l.kind == "dome" or i in dyn:
+            continue
+        (baked if l.direct == "baked" else runtime).append(i)
+    return tuple(baked), tuple(runtime)
+
+
+def _tri_emission(scene) -> np.ndarray:
+    """(T + 1, 3) float64 emitted radiance per flat triangle (last row 0)."""
+    table = np.zeros((len(scene.materials) + 1, 3))
+    for i, m in enumerate(scene.materials):
+        table[i] = np.asarray(m.emissive, np.float64).reshape(3)
+    idx = np.asarray(scene.tri_material, np.int64)
+    return np.vstack([table[np.where(idx >= 0, idx, len(scene.materials))], np.zeros((1, 3))])
+
+
+def door_sampling_box(scene, door) -> tuple[np.ndarray, np.ndarray]:
+    """World AABB (lo (3,), hi (3,)) float64: the opening box united with the leaf's bounds."""
+    lo = np.minimum(np.asarray(door.opening_min, np.float64), np.asarray(door.opening_max, np.float64))
+    hi = np.maximum(np.asarray(door.opening_min, np.float64), np.asarray(door.opening_max, np.float64))
+    leaf = np.isin(scene.tri_mesh, np.asarray(door.leaf_meshes, np.int64))
+    if leaf.any():
+        v = scene.tri_vertices[leaf].reshape(-1, 3)
+        lo = np.minimum(lo, v.min(0))
+        hi = np.maximum(hi, v.max(0))
+    pad = 1e-5 * max(float(np.linalg.norm(hi - lo)), 1e-9)
+    return lo - pad, hi + pad
+
+
+def _box_faces(lo, hi):
+    """Six faces (corner s (6,3), edge ex (6,3), edge ey (6,3), outward normal n (6,3), area (6,))."""
+    s, ex, ey, nn = [], [], [], []
+    d = hi - lo
+    for axis in range(3):
+        a, b = (axis + 1) % 3, (axis + 2) % 3
+        for side in (0, 1):
+            c = lo.copy()
+            c[axis] = hi[axis] if side else lo[axis]
+            e1 = np.zeros(3); e1[a] = d[a]
+            e2 = np.zeros(3); e2[b] = d[b]
+            n = np.zeros(3); n[axis] = 1.0 if side else -1.0
+            s.append(c); ex.append(e1); ey.append(e2); nn.append(n)
+    s, ex, ey, nn = (np.array(x) for x in (s, ex, ey, nn))
+    area = np.linalg.norm(np.cross(ex, ey), axis=1)
+    return s, ex, ey, nn, area
+
+
+def swung_leaf(scene, door, degrees: float = 90.0, hinge: str = "min") -> np.ndarray:
+    """(t, 3, 3) float64 the leaf's triangles rotated about a vertical hinge edge.
+
+    The door schema carries no hinge, so this is for measuring the leak only: the
+    hinge is the vertical (scene up axis) edge of the leaf bounds at the low
+    ('min') or high ('max') end of the opening's widest horizontal axis.
+    """
+    leaf = np.isin(scene.tri_mesh, np.asarray(door.leaf_meshes, np.int64))
+    tv = scene.tri_vertices[leaf]
+    if tv.size == 0:
+        return np.zeros((0, 3, 3))
+    up = {"X": 0, "Y": 1, "Z": 2}.get(str(scene.up_axis).upper(), 1)
+    v = tv.reshape(-1, 3)
+    lo, hi = v.min(0), v.max(0)
+    horiz = [a for a in range(3) if a != up]
+    wide = max(horiz, key=lambda a: hi[a] - lo[a])
+    pivot = (lo + hi) / 2.0
+    pivot[wide] = lo[wide] if hinge == "min" else hi[wide]
+    th = np.radians(degrees)
+    c, s = np.cos(th), np.sin(th)
+    R = np.eye(3)
+    a, b = [k for k in range(3) if k != up]
+    R[a, a], R[a, b], R[b, a], R[b, b] = c, -s, s, c
+    return ((v - pivot) @ R.T + pivot).reshape(-1, 3, 3)
+
+
+class _Scene:
+    """Per-door ray-tracing state: closed/open tracers, leaf mask, radiance lookups."""
+
+    def __init__(self, scene, door, base, extra_blockers):
+        from uberbake.bake.transport import TexelLookup
+        from uberbake.raytrace import RayTracer
+
+        self.T = scene.n_triangles
+        casters = np.array([m.casts_shadows for m in scene.meshes], bool)
+        leaf_mesh = np.zeros(len(scene.meshes), bool)
+        leaf_mesh[np.asarray(door.leaf_meshes, np.int64)] = True
+        self.leaf_tri = np.append(leaf_mesh[scene.tri_mesh], False)     # row T = "no triangle"
+        include = (casters & ~leaf_mesh)[scene.tri_mesh]
+        tv = scene.tri_vertices
+        extra = np.zeros((0, 3, 3)) if extra_blockers is None else np.asarray(extra_blockers, np.float64)
+        if extra.size:
+            tv = np.concatenate([tv, extra.reshape(-1, 3, 3)])
+            include = np.concatenate([include, np.ones(extra.shape[0], bool)])
+        self.closed = base.tracer_closed
+        self.open = RayTracer(tv, include=include, diagonal=scene.diagonal)
+        self.open_shadow = {}
+        for i, tr in (base.shadow_tracers or {}).items():
+            link = scene.lights[i].shadow_link
+            link = np.ones(len(scene.meshes), bool) if link is None else np.asarray(link, bool)
+            inc = (link & casters & ~leaf_mesh)[scene.tri_mesh]
+            if extra.size:
+                inc = np.concatenate([inc, np.ones(extra.shape[0], bool)])
+            self.open_shadow[i] = RayTracer(tv, include=inc, diagonal=scene.diagonal)
+        self.lookup = TexelLookup(base.atlas, base.texels)
+        self.emission = _tri_emission(scene)
+        self.sky = base.sky
+        self.n_tex = int(base.texels.n)
+
+    def texel_value(self, hits, dirs, L_tex, *, emission: bool, sky: bool):
+        """(m, 3) radiance along -dirs at open-state hits (front faces only).
+
+        L_tex : (n_texels, 3) float64 texel outgoing radiance (bilinear taps).
+        Hits on ``extra_blockers`` absorb; back faces reflect and emit nothing;
+        misses give sky(dir) when ``sky`` (0 otherwise). Returns (value (m,3),
+        surface part (m,3), sky part (m,3)).
+        """
+        tri = hits.tri
+        m = tri.shape[0]
+        hit = tri >= 0
+        scene_hit = hit & (tri < self.T)
+        front = scene_hit & (np.einsum("ij,ij->i", np.asarray(dirs, np.float64), hits.ng.astype(np.float64)) < 0)
+        tri_s = np.where(front, tri, -1)
+        cols, w, _ = self.lookup.footprint(tri_s, hits.u, hits.v)
+        Lp = np.vstack([np.asarray(L_tex, np.float64).reshape(-1, 3), np.zeros((1, 3))])
+        surf = np.einsum("mk,mkc->mc", w.astype(np.float64), Lp[np.where(cols >= 0, cols, self.n_tex)])
+        if emission:
+            surf += self.emission[np.where(front, tri, self.T)]
+        skyv = np.zeros((m, 3))
+        if sky and self.sky is not None:
+            mi = np.flatnonzero(~hit)
+            if mi.size:
+                skyv[mi] = np.asarray(self.sky(np.asarray(dirs)[mi]), np.float64).reshape(-1, 3)
+        return surf, skyv, front, cols, w
+
+
+# -- box sampling ------------------------------------------------------------------------
+def _box_solid_angles(p, faces, lo, hi):
+    """Per-receiver face solid angles (n, 6) float64 of the faces it sees (0 otherwise)."""
+    from uberbake.bake.direct import _spherical_rect
+
+    s, ex, ey, nn, area = faces
+    n = p.shape[0]
+    tol = 1e-9 * max(float(np.linalg.norm(hi - lo)), 1e-12)
+    inside = np.all((p >= lo - tol) & (p <= hi + tol), axis=1)
+    centre = s + 0.5 * (ex + ey)
+    om = np.zeros((n, 6))
+    u0 = np.full((n, 1, 2), 0.5)
+    for f in range(6):
+        side = ((p - centre[f]) @ nn[f])
+        sees = np.where(inside, side < -tol, side > tol)
+        idx = np.flatnonzero(sees)
+        if idx.size == 0:
+            continue
+        _, _, omega = _spherical_rect(p[idx], s[f], ex[f], ey[f], u0[idx])
+        omega = np.where(np.isfinite(omega) & (omega > 0), omega, 0.0)
+        # area-sampling solid angle estimate as a floor (tiny faces lose digits)
+        d = centre[f] - p[idx]
+        dd = np.maximum((d * d).sum(1), 1e-300)
+        approx = area[f] * np.abs(d @ nn[f]) / dd ** 1.5
+        om[idx, f] = np.where(omega > _MIN_SPHERICAL, omega, np.minimum(approx, 2 * np.pi))
+    return om
+
+
+def _sample_box(p, om, faces, k, rng):
+    """k directions per receiver, uniform-ish in the box's solid angle.
+
+    p (n,3); om (n,6) from _box_solid_angles. Returns wi (n,k,3) unit, pdf (n,k)
+    solid-angle pdf (0 = invalid sample).
+    """
+    from uberbake.bake.direct import _spherical_rect
+
+    s, ex, ey, nn, area = faces
+    n = p.shape[0]
+    tot = om.sum(1)
+    P = om / np.where(tot > 0, tot, 1.0)[:, None]
+    cdf = np.cumsum(P, axis=1)
+    u = sampling.stratified_2d(n, k, rng)
+    us = rng.random((n, k))                     # face choice (independent of the 2-D strata)
+    face = np.minimum((us[..., None] >= cdf[:, None, :]).sum(-1), 5)
+    wi = np.zeros((n, k, 3))
+    pdf = np.zeros((n, k))
+    for f in range(6):
+        ri, si = np.nonzero((face == f) & (P[:, f:f + 1] > 0))
+        if ri.size == 0:
+            continue
+        pp = p[ri]
+        uu = u[ri, si][:, None, :]
+        sph = om[ri, f] > _MIN_SPHERICAL
+        x = np.empty((ri.size, 3))
+        pf = np.empty(ri.size)
+        if sph.any():
+            j = np.flatnonzero(sph)
+            pts, pdf_s, omega = _spherical_rect(pp[j], s[f], ex[f], ey[f], uu[j])
+            x[j] = pts[:, 0]
+            pf[j] = np.where(np.isfinite(pdf_s) & (omega > 0), pdf_s, 0.0)
+        if (~sph).any():
+            j = np.flatnonzero(~sph)
+            xa = s[f] + uu[j, 0, 0:1] * ex[f] + uu[j, 0, 1:2] * ey[f]
+            d = xa - pp[j]
+            dd = np.linalg.norm(d, axis=1)
+            c = np.abs(d @ nn[f]) / np.maximum(dd, 1e-300)
+            x[j] = xa
+            pf[j] = np.where(c > 1e-9, dd * dd / (area[f] * np.maximum(c, 1e-9)), 0.0)
+        d = x - pp
+        w = _unit(d)
+        wi[ri, si] = w
+        pdf[ri, si] = P[ri, f] * pf
+    pdf = np.where(np.isfinite(pdf), pdf, 0.0)
+    return wi, pdf
+
+
+# -- component 1: direct through the door -----------------------------------------------
+def _direct_through(ds, base, recv, faces, lo, hi, k, rng, nc, sh_order, progress):
+    """Irradiance and SH at receivers ``recv`` from what lies beyond the opening.
+
+    Returns E_surf (r,3) (base L_out + emission beyond), E_sky (r,3), SH_surf,
+    SH_sky (r,nc,3), rays.
+    """
+    from uberbake.encode.sh import sh_basis
+
+    tex = base.texels
+    r = recv.size
+    E_s = np.zeros((r, 3)); E_k = np.zeros((r, 3))
+    H_s = np.zeros((r, nc, 3)); H_k = np.zeros((r, nc, 3))
+    rays = 0
+    step = max(1, _CHUNK_RAYS // k)
+    for a in range(0, r, step):
+        b = min(r, a + step)
+        idx = recv[a:b]
+        p = tex.position[idx].astype(np.float64)
+        nrm = tex.normal[idx].astype(np.float64)
+        gn = tex.geo_normal[idx].astype(np.float64)
+        om = _box_solid_angles(p, faces, lo, hi)
+        wi, pdf = _sample_box(p, om, faces, k, rng)
+        cos = np.einsum("nkj,nj->nk", wi, nrm)
+        ok = (pdf > 0) & (cos > 0) & (np.einsum("nkj,nj->nk", wi, gn) > 0)
+        ri, si = np.nonzero(ok)
+        if ri.size == 0:
+            continue
+        org = ds.closed.offset(p, gn)[ri]
+        d = wi[ri, si]
+        hc = ds.closed.intersect(org, d)
+        rays += ri.size
+        through = ds.leaf_tri[np.where(hc.tri >= 0, hc.tri, ds.T)]
+        j = np.flatnonzero(through)
+        if j.size == 0:
+            continue
+        ho = ds.open.intersect(org[j], d[j])
+        rays += j.size
+        surf, skyv, _, _, _ = ds.texel_value(ho, d[j], base.base_L_out, emission=True, sky=True)
+        rr, ss = ri[j], si[j]
+        wgt = 1.0 / (pdf[rr, ss] * k)
+        Y = sh_basis(d[j], sh_order) * wgt[:, None]                     # (m, nc)
+        c = cos[rr, ss] * wgt
+        loc = rr
+        for ch in range(3):
+            E_s[a:b, ch] += np.bincount(loc, c * surf[:, ch], minlength=b - a)
+            E_k[a:b, ch] += np.bincount(loc, c * skyv[:, ch], minlength=b - a)
+            for q in range(nc):
+                H_s[a:b, q, ch] += np.bincount(loc, Y[:, q] * surf[:, ch], minlength=b - a)
+                H_k[a:b, q, ch] += np.bincount(loc, Y[:, q] * skyv[:, ch], minlength=b - a)
+        progress("door direct", b, r)
+    return E_s, E_k, H_s, H_k, rays
+
+
+def _lights_through(scene, ds, base, ids, points, normals, geo, receiver_mesh, n_samples, seed, sh_order):
+    """Open-minus-closed direct light of lights ``ids`` (same random streams): (E, sh, rays)."""
+    from uberbake.bake.direct import direct_light
+
+    nc = (sh_order + 1) ** 2
+    n = points.shape[0]
+    if not ids or n == 0:
+        return np.zeros((n, 3)), np.zeros((n, nc, 3)), 0
+    kw = dict(n_samples=n_samples, sh_order=sh_order, geo_normals=geo, include_dome=False)
+    do = direct_light(scene.lights, ids, ds.open, points, normals, receiver_mesh, rng=np.random.default_rng(seed),
+                      shadow_tracers=ds.open_shadow, **kw)
+    dc = direct_light(scene.lights, ids, ds.closed, points, normals, receiver_mesh,
+                      rng=np.random.default_rng(seed), shadow_tracers=base.shadow_tracers or {}, **kw)
+    E = np.maximum(do.E - dc.E, 0.0)
+    sh = do.sh - dc.sh
+    return E, sh, do.rays + dc.rays
+
+
+# -- photons and the guide ---------------------------------------------------------------
+@dataclass(frozen=True)
+class _Clusters:
+    centre: np.ndarray     # (K, 3)
+    radius: np.ndarray     # (K,)
+    normal: np.ndarray     # (K, 3)
+    flux: np.ndarray       # (K,) reflected luminance flux
+
+
+def _shoot_photons(scene, ds, base, faces, n_photons, rng, light_ids, n_light_samples):
+    """Shadow photons from the opening: landing points and reflected flux.
+
+    Returns (pos (m,3), normal (m,3), flux (m,) luminance, rays, flow) where flow is
+    the luminance flux through the opening (W-equivalent, both directions).
+    """
+    from uberbake.bake.direct import direct_light
+
+    s, ex, ey, nn, area = faces
+    A = float(area.sum())
+    M = int(n_photons)
+    if M <= 0 or A <= 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), 0, 0.0
+    f = np.minimum(np.searchsorted(np.cumsum(area) / A, rng.random(M), side="right"), 5)
+    uv = rng.random((M, 2))
+    x = s[f] + uv[:, 0:1] * ex[f] + uv[:, 1:2] * ey[f]
+    loc, _ = sampling.cosine_hemisphere(rng.random((M, 2)))
+    w = _unit(sampling.to_world(loc, nn[f]))
+    eps = 1e-4 * float(np.linalg.norm(s[0] - (s[1] + ex[1] + ey[1]))) + ds.closed.epsilon(x)
+    org = x - nn[f] * eps[:, None]
+    rays = 0
+    # radiance flowing through: backward rays, counted when the closed leaf blocks them
+    hc = ds.closed.intersect(org, -w)
+    rays += M
+    thr = np.flatnonzero(ds.leaf_tri[np.where(hc.tri >= 0, hc.tri, ds.T)])
+    srcs_o, srcs_w, srcs_phi = [], [], []
+    if thr.size:
+        ho = ds.open.intersect(org[thr], -w[thr])
+        rays += thr.size
+        surf, skyv, _, _, _ = ds.texel_value(ho, -w[thr], base.base_L_out, emission=True, sky=True)
+        phi = (surf + skyv) @ LUMA * np.pi * A / M
+        srcs_o.append(org[thr]); srcs_w.append(w[thr]); srcs_phi.append(phi)
+    # base lights through the opening: one photon per origin and light, sent along
+    # the direction from the light (a guide only: exact for small lights)
+    for li in light_ids:
+        nrm = -nn[f]
+        E, _, r = _lights_through(scene, ds, base, [li], org, nrm, nrm, np.full(M, -1),
+                                  n_light_samples, _seed(rng), 0)
+        rays += r
+        lum = E @ LUMA
+        j = np.flatnonzero(lum > 0)
+        if j.size == 0:
+            continue
+        L = scene.lights[li]
+        m = np.asarray(L.world_from_light, np.float64)
+        if L.kind == "distant":
+            dl = np.broadcast_to(-_unit(m[2, :3]), (j.size, 3)).copy()
+        else:
+            dl = _unit(org[j] - m[3, :3])
+        good = (dl * nn[f][j]).sum(1) > 0
+        j, dl = j[good], dl[good]
+        srcs_o.append(org[j]); srcs_w.append(dl); srcs_phi.append(lum[j] * A / M)
+    if not srcs_o:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), rays, 0.0
+    o = np.concatenate(srcs_o); d = np.concatenate(srcs_w); phi = np.concatenate(srcs_phi)
+    flow = float(phi.sum())
+    h = ds.open.intersect(o, d)
+    rays += o.shape[0]
+    alb = np.asarray(base.texels.albedo, np.float64)
+    _, _, front, cols, wts = ds.texel_value(h, d, np.zeros((ds.n_tex, 3)), emission=False, sky=False)
+    ap = np.vstack([alb, np.zeros((1, 3))])
+    rho = np.einsum("mk,mkc->mc", wts.astype(np.float64), ap[np.where(cols >= 0, cols, ds.n_tex)]) @ LUMA
+    keep = front & (cols.max(1) >= 0) & (rho > 0) & (phi > 0)
+    pos = o[keep] + d[keep] * h.t[keep, None].astype(np.float64)
+    ng = _unit(h.ng[keep].astype(np.float64))
+    return pos, ng, phi[keep] * rho[keep], rays, flow
+
+
+def _cluster(pos, nrm, flux, cell: float) -> _Clusters:
+    """Bin photon landings by (voxel of size ``cell``, dominant normal axis and sign)."""
+    if pos.shape[0] == 0:
+        z = np.zeros((0, 3))
+        return _Clusters(z, np.zeros(0), z, np.zeros(0))
+    vox = np.floor(pos / cell).astype(np.int64)
+    ax = np.argmax(np.abs(nrm), axis=1)
+    sg = (nrm[np.arange(nrm.shape[0]), ax] > 0).astype(np.int64)
+    key = np.concatenate([vox, (ax * 2 + sg)[:, None]], axis=1)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    K = int(inv.max()) + 1
+    F = np.bincount(inv, flux, minlength=K)
+    Fs = np.where(F > 0, F, 1.0)
+    c = np.stack([np.bincount(inv, flux * pos[:, i], minlength=K) for i in range(3)], 1) / Fs[:, None]
+    nm = _unit(np.stack([np.bincount(inv, flux * nrm[:, i], minlength=K) for i in range(3)], 1))
+    dist = np.linalg.norm(pos - c[inv], axis=1)
+    rad = np.zeros(K)
+    np.maximum.at(rad, inv, dist)
+    rad = np.maximum(rad, 0.25 * cell)
+    order = np.argsort(-F)
+    cum = np.cumsum(F[order]) / max(F.sum(), 1e-300)
+    nkeep = min(MAX_CLUSTERS, int(np.searchsorted(cum, 0.995)) + 1)
+    sel = order[:nkeep]
+    sel = sel[F[sel] > 0]
+    return _Clusters(c[sel], rad[sel] * 1.05, nm[sel], F[sel])
+
+
+def _guide_weights(p, nrm, cl: _Clusters, box, top: int = 8):
+    """Per-receiver guide: its ``top`` best same-side clusters, plus the opening.
+
+    Clusters on the other side of the opening's plane (its thinnest axis) are
+    reachable only through the opening, so their score goes to an "opening"
+    lobe (directions uniform in the opening box's solid angle) instead of cones
+    aimed through the wall. The score ~ flux * cos_receiver * (0.2 + cos_cluster)
+    / d^2 is the cluster's contribution up to visibility; any choice keeps the
+    estimator unbiased (the pdfs are evaluated exactly).
+    Returns P (n, J) cluster selection probabilities (rows sum to 1, or 0), omc
+    (n, J) cone 1 - cos_max, axes (n, J, 3), q_box (n,) probability of the
+    opening lobe.
+    """
+    lo, hi = box
+    ax = int(np.argmin(hi - lo))
+    c0 = 0.5 * (lo[ax] + hi[ax])
+    d = cl.centre[None, :, :] - p[:, None, :]
+    dist = np.linalg.norm(d, axis=2)
+    w = d / np.where(dist > 0, dist, 1.0)[..., None]
+    cos_r = np.einsum("nkj,nj->nk", w, nrm)
+    cos_c = -np.einsum("nkj,kj->nk", w, cl.normal)
+    far = dist > cl.radius[None, :] * 1.001
+    sin2 = np.where(far, (cl.radius[None, :] / np.where(far, dist, 1.0)) ** 2, 1.0)
+    omc = sin2 / (1.0 + np.sqrt(np.maximum(0.0, 1.0 - sin2)))
+    score = cl.flux[None, :] * np.maximum(cos_r + np.sqrt(sin2), 0.0) * (0.2 + np.maximum(cos_c, 0.0)) \
+        / np.maximum(dist * dist, 1e-300)
+    score = np.where(far, score, 0.0)
+    other = (np.sign(p[:, ax] - c0)[:, None] * np.sign(cl.centre[:, ax] - c0)[None, :]) < 0
+    s_box = np.where(other, score, 0.0).sum(1)
+    score = np.where(other, 0.0, score)
+    K = score.shape[1]
+    if K > top:
+        j = np.argpartition(-score, top - 1, axis=1)[:, :top]
+        rows = np.arange(score.shape[0])[:, None]
+        score, omc, w, far = score[rows, j], omc[rows, j], w[rows, j], far[rows, j]
+    tot = score.sum(1)
+    P = score / np.where(tot > 0, tot, 1.0)[:, None]
+    q_box = s_box / np.where(s_box + tot > 0, s_box + tot, 1.0)
+    return P, np.where(far & (P > 0), omc, 0.0), w, q_box
+
+
+def _box_pdf(p, dirs, om, lo, hi):
+    """Solid-angle pdf (n, k) of ``_sample_box`` with face solid angles ``om`` (n, 6),
+    valid when every face with om > 0 is sampled spherically (om > _MIN_SPHERICAL)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        t1 = (lo[None, None, :] - p[:, None, :]) * inv
+        t2 = (hi[None, None, :] - p[:, None, :]) * inv
+    t1 = np.nan_to_num(t1, nan=-np.inf)
+    t2 = np.nan_to_num(t2, nan=np.inf)
+    tmin = np.minimum(t1, t2)
+    tmax = np.maximum(t1, t2)
+    t_near = tmin.max(-1)
+    t_far = tmax.min(-1)
+    inside = np.all((p >= lo) & (p <= hi), axis=1)[:, None]
+    a_in = np.argmin(tmax, axis=-1)
+    a_out = np.argmax(tmin, axis=-1)
+    a = np.where(inside, a_in, a_out)
+    comp = np.take_along_axis(dirs, a[..., None], axis=-1)[..., 0]
+    side = np.where(inside, comp > 0, comp < 0).astype(np.int64)
+    face = a * 2 + side
+    hit = np.where(inside, t_far > 0, (t_near <= t_far) & (t_far > 0))
+    tot = om.sum(1)
+    inv_tot = np.where(tot > 0, 1.0 / np.where(tot > 0, tot, 1.0), 0.0)[:, None]
+    used = np.take_along_axis(om, face, axis=1) > 0
+    return np.where(hit & used, inv_tot, 0.0)
+
+
+def _guide_pdf(dirs, P, omc, axes):
+    """Solid-angle pdf (n, k) of the cluster-cone mixture at dirs (n, k, 3)."""
+    n, k = dirs.shape[:2]
+    K = P.shape[1]
+    out = np.zeros((n, k))
+    if K == 0:
+        return out
+    dens = np.where(omc > 0, P / (2 * np.pi * np.where(omc > 0, omc, 1.0)), 0.0)   # (n, K)
+    step = max(1, _GUIDE_EVAL // max(k * K, 1))
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        c = np.einsum("nkj,nqj->nkq", dirs[a:b], axes[a:b])                         # (r, k, K)
+        inside = (1.0 - c) <= omc[a:b, None, :]
+        out[a:b] = np.where(inside, dens[a:b, None, :], 0.0).sum(-1)
+    return out
+
+
+def _sample_guide(P, omc, axes, k, rng):
+    """k directions per receiver from the cluster-cone mixture: (n, k, 3)."""
+    n, K = P.shape
+    cdf = np.cumsum(P, axis=1)
+    uc = rng.random((n, k))
+    c = np.minimum((uc[..., None] >= cdf[:, None, :]).sum(-1), K - 1)
+    u = sampling.stratified_2d(n, k, rng)
+    rows = np.arange(n)[:, None]
+    loc, _ = sampling.uniform_cone(u, 1.0 - omc[rows, c], one_minus_cos_max=omc[rows, c])
+    return _unit(sampling.to_world(loc, axes[rows, c]))
+
+
+# -- component 2: one guided bounce ------------------------------------------------------
+def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, cluster_share, rng, nc, sh_order,
+            cosine_fraction, progress):
+    """Gather ``L1`` (n_texels,3) texel radiance at receivers through the open scene."""
+    from uberbake.encode.sh import sh_basis
+
+    tex = base.texels
+    r = recv.size
+    E = np.zeros((r, 3))
+    H = np.zeros((r, nc, 3))
+    rays = 0
+    K = cl.flux.size
+    use_guide = guided and K > 0
+    k_g = int(round(guide_fraction * k)) if use_guide else 0
+    k_h = k - k_g
+    step = max(1, _CHUNK_RAYS // k)
+    for a in range(0, r, step):
+        b = min(r, a + step)
+        idx = recv[a:b]
+        p = tex.position[idx].astype(np.float64)
+        nrm = tex.normal[idx].astype(np.float64)
+        gn = tex.geo_normal[idx].astype(np.float64)
+        parts = []
+        if k_h:
+            dh, _ = sampling.gather_directions(nrm, k_h, rng, cosine_fraction=cosine_fraction)
+            parts.append(dh)
+        if k_g:
+            P, omc, axes, q_b = _guide_weights(p, nrm, cl, box)
+            om_g = _box_solid_angles(p, faces, *box)
+            om_g = np.where(om_g > _MIN_SPHERICAL, om_g, 0.0)
+            has_c = P.sum(1) > 0
+            has_b = om_g.sum(1) > 0
+            q_b = np.where(has_b, np.where(has_c, q_b, 1.0), 0.0)
+            has = has_c | has_b
+            dc = _sample_guide(P, omc, axes, k_g, rng)
+            db, _ = _sample_box(p, om_g, faces, k_g, rng)
+            dh2, _ = sampling.gather_directions(nrm, k_g, rng, cosine_fraction=cosine_fraction)
+            ug = rng.random((b - a, k_g))
+            qc = np.where(has_c, cluster_share, 0.0)
+            # opening lobe with prob q_b, else clusters with prob qc, else the hemisphere
+            dg = np.where((ug < q_b[:, None])[..., None], db,
+                          np.where((ug < (q_b + (1.0 - q_b) * qc)[:, None])[..., None], dc, dh2))
+            # receivers with no usable lobe fall back to the hemisphere for those rays
+            if (~has).any():
+                dfb, _ = sampling.gather_directions(nrm[~has], k_g, rng, cosine_fraction=cosine_fraction)
+                dg[~has] = dfb
+            parts.append(dg)
+        dirs = _unit(np.concatenate(parts, axis=1))                              # (n, k, 3)
+        cos = np.einsum("nkj,nj->nk", dirs, nrm)
+        ph = sampling.mixture_pdf(cos, cosine_fraction)
+        if k_g:
+            pg = ((1.0 - q_b) * qc)[:, None] * _guide_pdf(dirs, P, omc, axes) \
+                + ((1.0 - q_b) * (1.0 - qc))[:, None] * ph + q_b[:, None] * _box_pdf(p, dirs, om_g, *box)
+            kh_eff = np.where(has, k_h, k)[:, None]
+            kg_eff = np.where(has, k_g, 0)[:, None]
+            denom = kh_eff * ph + kg_eff * pg
+        else:
+            denom = k * ph
+        ok = (denom > 0) & (cos > 0) & (np.einsum("nkj,nj->nk", dirs, gn) > 0)
+        ri, si = np.nonzero(ok)
+        if ri.size == 0:
+            continue
+        org = ds.open.offset(p, gn)[ri]
+        d = dirs[ri, si]
+        h = ds.open.intersect(org, d)
+        rays += ri.size
+        surf, _, _, _, _ = ds.texel_value(h, d, L1, emission=False, sky=False)
+        wgt = 1.0 / denom[ri, si]
+        c = cos[ri, si] * wgt
+        Y = sh_basis(d, sh_order) * wgt[:, None]
+        for ch in range(3):
+            E[a:b, ch] += np.bincount(ri, c * surf[:, ch], minlength=b - a)
+            for q in range(nc):
+                H[a:b, q, ch] += np.bincount(ri, Y[:, q] * surf[:, ch], minlength=b - a)
+        progress("door bounce", b, r)
+    return E, H, rays
+
+
+# -- the bake ---------------------------------------------------------------------------------
+def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.random.Generator,
+              guided: bool = True, progress=None, n_direct: int | None = None, n_gather: int | None = None,
+              n_photons: int | None = None, guide_fraction: float = 0.5, cluster_share: float = 0.25,
+              cull_fraction: float | None = None, cluster_size: float | None = None,
+              extra_blockers: np.ndarray | None = None, cosine_fraction: float = 0.75) -> DoorContribution:
+    """Bake door ``scene.doors[door_index]``'s contribution S_door over the closed base.
+
+    Parameters
+    ----------
+    scene : BakeScene. base : DoorBase (``prepare_base`` or the pipeline's pieces).
+    settings : BakeSettings (gather_samples, light_samples, max_bounces, sh_order).
+    rng : np.random.Generator; stage seeds are drawn from it up front.
+    guided : steer the bounce's gather rays toward photon clusters (else the
+        transport's defensive hemisphere mixture for every ray).
+    n_direct : rays toward the opening per receiver (default settings.gather_samples).
+    n_gather : bounce gather rays per receiver (default settings.gather_samples).
+    n_photons : shadow photons (default 8 per direct receiver, at least 2^14).
+    guide_fraction : share of the gather rays drawn from the guide (0..1).
+    cluster_share : within the guide, the share of rays aimed at same-side photon
+        clusters (the rest of the guide's same-side share uses the hemisphere;
+        light from the far side of the opening is aimed through the opening).
+    cull_fraction : receivers whose solid angle of the opening box is below
+        pi * cull_fraction (irradiance bound below cull_fraction of a hemisphere of
+        the brightest radiance seen through it), and bounce receivers whose
+        photon-cluster bound is below cull_fraction of the brightest door-direct
+        irradiance, are skipped. Default 0.1 * door.receiver_threshold.
+    cluster_size : photon cluster cell (default a quarter of the opening's largest side).
+    extra_blockers : (m, 3, 3) float triangles that block (absorb) in the open state
+        only, e.g. ``swung_leaf(scene, door)`` to measure the leak.
+    progress : optional ``progress(stage, done, total)``.
+
+    Returns DoorContribution (receivers with E > 0 in the culled region).
+    Bounces: max_bounces = 0 gives the direct part only, 1 adds the guided bounce,
+    more add max_bounces - 1 transport bounces.
+    """
+    progress = progress or _noop
+    t_all = time.perf_counter()
+    door = scene.doors[door_index]
+    tex = base.texels
+    n_tex = tex.n
+    sh_order = int(settings.sh_order)
+    nc = (sh_order + 1) ** 2
+    k_d = int(n_direct or settings.gather_samples)
+    k_g = int(n_gather or settings.gather_samples)
+    cull = 0.1 * float(door.receiver_threshold) if cull_fraction is None else float(cull_fraction)
+    seeds = [_seed(rng) for _ in range(4)]
+    st = dict(rays=0)
+
+    t0 = time.perf_counter()
+    ds = _Scene(scene, door, base, extra_blockers)
+    lo, hi = door_sampling_box(scene, door)
+    faces = _box_faces(lo, hi)
+    st["t_setup"] = time.perf_counter() - t0
+
+    # receivers: valid, lightmapped, not on a leaf
+    recv_mesh = scene.tri_mesh[np.asarray(tex.tri, np.int64)]
+    cand = np.asarray(tex.valid, bool) & ~np.isin(recv_mesh, np.asarray(door.leaf_meshes, np.int64))
+    pos = tex.position.astype(np.float64)
+    nrm = tex.normal.astype(np.float64)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    inside = np.all((pos >= lo) & (pos <= hi), axis=1)
+    facing = inside | (np.einsum("nkj,nj->nk", corners[None] - pos[:, None], nrm).max(1) > 0)
+    c_idx = np.flatnonzero(cand & facing)
+    om = _box_solid_angles(pos[c_idx], faces, lo, hi).sum(1) if c_idx.size else np.zeros(0)
+    recv1 = c_idx[om >= np.pi * cull]
+    st["n_direct_receivers"] = int(recv1.size)
+
+    # 1. direct through the door
+    t0 = time.perf_counter()
+    E_s, E_k, H_s, H_k, r = _direct_through(ds, base, recv1, faces, lo, hi, k_d, np.random.default_rng(seeds[0]),
+                                            nc, sh_order, progress)
+    st["rays_direct"] = r
+    st["t_direct"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    args = (pos[recv1], nrm[recv1], tex.geo_normal[recv1].astype(np.float64), recv_mesh[recv1],
+            int(settings.light_samples))
+    E_lb, H_lb, r1 = _lights_through(scene, ds, base, list(base.light_ids), *args, seeds[1], sh_order)
+    E_lr, _, r2 = _lights_through(scene, ds, base, list(base.runtime_light_ids), *args, seeds[1] + 1, sh_order)
+    st["rays_lights"] = r1 + r2
+    st["t_lights"] = time.perf_counter() - t0
+    E1_src = np.zeros((n_tex, 3))          # what door-lit texels reflect (incl. run-time direct)
+    E1_src[recv1] = E_s + E_k + E_lb + E_lr
+    E1 = np.zeros((n_tex, 3))              # what is stored
+    E1[recv1] = E_s + E_lb + (E_k if base.sky_stored else 0.0)
+    H1 = np.zeros((n_tex, nc, 3))
+    H1[recv1] = H_s + H_lb[:, :nc] + (H_k if base.sky_stored else 0.0)
+
+    E_tot = E1.copy()
+    H_tot = H1.copy()
+    region = np.zeros(n_tex, bool)
+    region[recv1] = True
+    albedo = np.asarray(tex.albedo, np.float64)
+    st.update(rays_photons=0, rays_gather=0, n_bounce_receivers=0, n_photons_landed=0, n_clusters=0,
+              energy_bounce=0.0, energy_further=0.0, energy_dropped_further=0.0, t_photons=0.0, t_bounce=0.0,
+              t_further=0.0)
+    if int(settings.max_bounces) >= 1 and E1_src.any():
+        # photons -> clusters (the guide; also the bounce receivers' bound)
+        t0 = time.perf_counter()
+        prng = np.random.default_rng(seeds[2])
+        M = int(n_photons) if n_photons is not None else max(1 << 14, 8 * max(int(recv1.size), 1))
+        ppos, pn, pflux, r, flow = _shoot_photons(scene, ds, base, faces, M, prng,
+                                                  tuple(base.light_ids) + tuple(base.runtime_light_ids),
+                                                  max(1, int(settings.light_samples) // 8))
+        cell = float(cluster_size) if cluster_size else 0.25 * float((hi - lo).max())
+        cl = _cluster(ppos, pn, pflux, cell)
+        st.update(rays_photons=r, n_photons_landed=int(ppos.shape[0]), n_clusters=int(cl.flux.size),
+                  photon_flow=flow, t_photons=time.perf_counter() - t0)
+        # bounce receivers: cluster-flux bound above cull * brightest direct
+        L1 = albedo / np.pi * E1_src
+        e_ref = float((E1_src @ LUMA).max())
+        cand2 = np.flatnonzero(cand)
+        if cl.flux.size:
+            bound = np.zeros(cand2.size)
+            step = max(1, _GUIDE_EVAL // max(cl.flux.size, 1))
+            for a in range(0, cand2.size, step):
+                pp = pos[cand2[a:a + step]]
+                d = np.linalg.norm(cl.centre[None] - pp[:, None], axis=2)
+                dd = np.maximum(d - cl.radius[None], 0.0)
+                with np.errstate(divide="ignore", over="ignore"):
+                    bound[a:a + step] = np.where(dd > 0, cl.flux[None] / (np.pi * np.maximum(dd, 1e-300) ** 2),
+                                                 np.inf).sum(1)
+            # photon fluxes are luminance W; E bound in luminance, vs the door's direct peak
+            keep2 = bound >= cull * e_ref
+        else:
+            keep2 = np.zeros(cand2.size, bool)
+        recv2 = np.union1d(cand2[keep2], recv1)
+        st["n_bounce_receivers"] = int(recv2.size)
+        t0 = time.perf_counter()
+        E2, H2, r = _bounce(ds, base, recv2, L1, cl, (lo, hi), faces, k_g, guided, guide_fraction, cluster_share,
+                            np.random.default_rng(seeds[3]),
+                            nc, sh_order, cosine_fraction, progress)
+        st["rays_gather"] = r
+        st["t_bounce"] = time.perf_counter() - t0
+        E_tot[recv2] += E2
+        H_tot[recv2] += H2
+        region[recv2] = True
+        st["energy_bounce"] = float((E2 @ LUMA).sum())
+        # 3. further bounces through the base (closed) operator, leaf light zeroed
+        t0 = time.perf_counter()
+        tr = base.transport
+        leaf_tex = np.isin(recv_mesh, np.asarray(door.leaf_meshes, np.int64))
+        Bk = np.zeros((n_tex, 3))
+        Bk[recv2] = E2
+        acc_src = np.zeros((n_tex, 3))
+        further = np.zeros((n_tex, 3))
+        for _ in range(max(0, int(settings.max_bounces) - 1)):
+            Bk[leaf_tex] = 0.0
+            acc_src += Bk
+            Bk = np.nan_to_num(tr.apply(albedo / np.pi * Bk, 0)[:, 0], nan=0.0, posinf=0.0, neginf=0.0)
+            further += Bk
+            if float(Bk.sum()) <= settings.bounce_tolerance * max(float(acc_src.sum()), 1e-300):
+                break
+        if acc_src.any() and settings.max_bounces > 1:
+            Hf = np.nan_to_num(tr.apply(albedo / np.pi * acc_src, slice(1, None)), nan=0.0, posinf=0.0, neginf=0.0)
+            ncf = min(nc, Hf.shape[1])
+            H_tot[region, :ncf] += Hf[region, :ncf]
+        E_tot[region] += further[region]
+        st["energy_further"] = float((further[region] @ LUMA).sum())
+        st["energy_dropped_further"] = float((np.maximum(further[~region], 0) @ LUMA).sum())
+        st["t_further"] = time.perf_counter() - t0
+
+    E_tot = np.maximum(np.nan_to_num(E_tot, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    H_tot = np.nan_to_num(H_tot, nan=0.0, posinf=0.0, neginf=0.0)
+    out = np.flatnonzero(region & (E_tot.max(1) > 0))
+    st["energy_direct"] = float((E1[recv1] @ LUMA).sum())
+    st["rays"] = int(st["rays_direct"] + st["rays_lights"] + st["rays_photons"] + st["rays_gather"])
+    st["receivers_considered"] = int(cand.sum())
+    st["t_total"] = time.perf_counter() - t_all
+    return DoorContribution(receivers=out.astype(np.int64), E=E_tot[out], sh=H_tot[out], stats=st)
+
+
+# -- a base bake for tests, benchmarks and tools -----------------------------------------------
+def prepare_base(scene, settings, *, rng: np.random.Generator | None = None, progress=None) -> DoorBase:
+    """Bake the closed-door base (dynamic sets off) and return what door bakes need.
+
+    Same steps as ``pipeline.bake_scene`` (atlas, texels, gather transport with
+    the dome as sky, base lights by shadow rays, bounces), kept here so that a
+    door can be baked without the full pipeline; the pipeline should build a
+    DoorBase from its own pieces instead.
+    """
+    from uberbake.bake.direct import direct_light, sky_radiance
+    from uberbake.bake.pipeline import _shadow_tracers
+    from uberbake.bake.texels import rasterize_texels
+    from uberbake.bake.transport import build_transport
+    from uberbake.bake.unwrap import build_atlas
+    from uberbake.raytrace import RayTracer
+
+    progress = progress or _noop
+    if rng is None:
+        rng = np.random.default_rng(np.random.SeedSequence(settings.seed))
+    g_rng, l_rng = np.random.default_rng(_seed(rng)), np.random.default_rng(_seed(rng))
+    atlas = build_atlas(scene, settings, progress=progress)
+    casters = np.array([m.casts_shadows for m in scene.meshes], bool)
+    tracer = RayTracer(scene.tri_vertices, include=casters[scene.tri_mesh], diagonal=scene.diagonal)
+    texels = rasterize_texels(scene, atlas, tracer=tracer)
+    baked, runtime = base_light_ids(scene)
+    dyn = set()
+    for ls in scene.light_sets:
+        if ls.dynamic:
+            dyn.update(ls.lights)
+    domes = [l for i, l in enumerate(scene.lights) if l.kind == "dome" and i not in dyn]
+    sky = (lambda d: sky_radiance(domes, d)) if domes else None
+    transport = build_transport(tracer, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
+                                n_rays=settings.gather_samples, rng=g_rng, sky=sky, sh_order=settings.sh_order,
+                                progress=progress)
+    shadow = _shadow_tracers(scene, tracer, list(baked) + list(runtime))
+    E0 = transport.emission_E + transport.sky_E
+    ids = list(baked) + list(runtime)
+    if ids:
+        d = direct_light(scene.lights, ids, tracer, texels.position, texels.normal, scene.tri_mesh[texels.tri],
+                         n_samples=settings.light_samples, rng=l_rng, shadow_tracers=shadow,
+                         sh_order=settings.sh_order, geo_normals=texels.geo_normal, include_dome=False)
+        E0 = E0 + d.E
+    rho_pi = np.asarray(texels.albedo, np.float64) / np.pi
+    total = E0.copy()
+    bounce = E0
+    for _ in range(int(settings.max_bounces)):
+        bounce = np.nan_to_num(transport.apply(rho_pi * bounce, 0)[:, 0])
+        total += bounce
+        if float(bounce.sum()) <= settings.bounce_tolerance * max(float(total.sum()), 1e-300):
+            break
+    dome_stored = all(l.direct == "baked" for l in domes)
+    return DoorBase(tracer_closed=tracer, atlas=atlas, texels=texels, transport=transport,
+                    base_L_out=rho_pi * total, light_ids=tuple(baked), runtime_light_ids=tuple(runtime),
+                    sky=sky, sky_stored=dome_stored, shadow_tracers=shadow)
