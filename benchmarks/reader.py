@@ -6,9 +6,16 @@ triangles in all, quads, so every face is triangulated), then times
 * baseline: traverse + ``points`` / ``faceVertexCounts`` / ``faceVertexIndices`` as numpy
   arrays + each mesh's world transform (``UsdGeom.XformCache``);
 * ``read_stage``: the whole reader (validation, triangulation, normals, UVs, materials,
-  flat world arrays, hash).
+  flat world arrays, hash);
+* optionally ``--reference FILE``: another version of ``uberbake/usd_io/read.py`` (e.g. the
+  previous commit's, ``git show HEAD~1:uberbake/usd_io/read.py > /tmp/read_ref.py``), timed the
+  same way on the same stage, so before/after figures come from one run.
 
-Usage: python benchmarks/reader.py [--small N] [--big N] [--repeat R]
+The steps are timed round-robin (one repetition of each, then the next) and the best of
+``--repeat`` is kept, so load from other processes on a shared machine biases them alike.
+"cpu" is the process CPU time of that best run (all threads).
+
+Usage: python benchmarks/reader.py [--small N] [--big N] [--repeat R] [--reference FILE]
 Prints a table; the target is read_stage / baseline <= 3 (docs/reader.md).
 """
 from __future__ import annotations
@@ -72,6 +79,7 @@ def baseline(path: str) -> float:
             w = np.array(xf.GetLocalToWorldTransform(prim))
             total += p.shape[0] + c.shape[0] + i.shape[0] + w.shape[0]
     assert total > 0
+    del stage, xf, prim, m           # read_stage's own stage is closed inside the timed call too
     return time.perf_counter() - t0
 
 
@@ -100,25 +108,39 @@ def floor(path: str) -> float:
             out.append((p @ w[:3, :3] + w[3, :3])[tri])
     flat = np.concatenate(out)
     assert flat.shape[1:] == (3, 3)
+    del stage, xf, prim, m
     return time.perf_counter() - t0
 
 
-def reader(path: str) -> tuple[float, int]:
-    from uberbake.usd_io.read import read_stage
+def reader(path: str, read_stage=None) -> tuple[float, int]:
+    if read_stage is None:
+        from uberbake.usd_io.read import read_stage
 
     t0 = time.perf_counter()
     scene = read_stage(path)
     return time.perf_counter() - t0, scene.n_triangles
 
 
+def load_reference(file: str):
+    """``read_stage`` of another copy of uberbake/usd_io/read.py."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("uberbake_read_reference", file)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.read_stage
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Time read_stage against bare USD array reads.")
     ap.add_argument("--small", type=int, default=2000, help="number of small meshes (default 2000, 200 tris each)")
     ap.add_argument("--big", type=int, default=3, help="number of big meshes (default 3, ~204k tris each)")
-    ap.add_argument("--repeat", type=int, default=3, help="timed repetitions, best kept (default 3)")
+    ap.add_argument("--repeat", type=int, default=5, help="timed repetitions, best kept (default 5)")
+    ap.add_argument("--reference", metavar="FILE", help="another read.py to time on the same stage (before/after)")
     a = ap.parse_args(argv)
     import uberbake  # noqa: F401
 
+    ref = load_reference(a.reference) if a.reference else None
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "reader_bench.usdc")
         t0 = time.perf_counter()
@@ -126,30 +148,37 @@ def main(argv=None) -> int:
         t_build = time.perf_counter() - t0
         from pxr import Sdf
 
-        # fresh processes would be fairer; here every run re-opens the layer from disk
-        def uncached(fn):
-            best, extra = float("inf"), None
-            for _ in range(a.repeat):
+        steps = [("baseline (USD arrays + xform)", baseline), ("floor (+ fan + world (T,3,3))", floor),
+                 ("read_stage", reader)]
+        if ref is not None:
+            steps.append(("reference read_stage", lambda p: reader(p, ref)))
+        best = {name: (float("inf"), 0.0, None) for name, _ in steps}
+        for _ in range(a.repeat):
+            for name, fn in steps:
+                # fresh processes would be fairer; here every run re-opens the layer from disk
                 lyr = Sdf.Layer.Find(path)
                 if lyr is not None:
                     lyr.Reload(force=True)
+                c0 = time.process_time()
                 r = fn(path)
-                t, extra = (r, None) if isinstance(r, float) else r
-                best = min(best, t)
-            return best, extra
-        t_base, _ = uncached(baseline)
-        t_floor, _ = uncached(floor)
-        t_read, n = uncached(reader)
-    ratio = t_read / t_base if t_base > 0 else float("nan")
-    print(f"stage: {a.small} small + {a.big} big meshes, {tris:,} triangles (built in {t_build:.1f} s)",
-          file=sys.stderr)
-    print(f"{'step':<34}{'seconds':>10}{'M tris/s':>10}")
-    print(f"{'baseline (USD arrays + xform)':<34}{t_base:>10.3f}{tris / t_base / 1e6:>10.2f}")
-    print(f"{'floor (+ fan + world (T,3,3))':<34}{t_floor:>10.3f}{tris / t_floor / 1e6:>10.2f}")
-    print(f"{'read_stage':<34}{t_read:>10.3f}{n / t_read / 1e6:>10.2f}")
-    print(f"{'ratio read_stage / baseline':<34}{ratio:>10.2f}{'(target <= 3)':>14}")
-    print(f"{'ratio read_stage / floor':<34}{t_read / t_floor:>10.2f}")
-    return 0 if n == tris else 1
+                cpu = time.process_time() - c0
+                t, n = (r, None) if isinstance(r, float) else r
+                if t < best[name][0]:
+                    best[name] = (t, cpu, n)
+    print(f"stage: {a.small} small + {a.big} big meshes, {tris:,} triangles (built in {t_build:.1f} s), "
+          f"best of {a.repeat}", file=sys.stderr)
+    t_base = best[steps[0][0]][0]
+    print(f"{'step':<32}{'seconds':>9}{'cpu':>8}{'M tris/s':>10}{'x baseline':>12}")
+    for name, _ in steps:
+        t, cpu, _n = best[name]
+        print(f"{name:<32}{t:>9.3f}{cpu:>8.3f}{tris / t / 1e6:>10.2f}{t / t_base:>12.2f}")
+    t_read = best["read_stage"][0]
+    print(f"read_stage / baseline = {t_read / t_base:.2f} (target <= 3); "
+          f"read_stage / floor = {t_read / best[steps[1][0]][0]:.2f}")
+    if ref is not None:
+        print(f"reference / read_stage = {best['reference read_stage'][0] / t_read:.2f}x")
+    ok = best["read_stage"][2] == tris and (ref is None or best["reference read_stage"][2] == tris)
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """read_stage: geometry, normals, UVs, transforms, instancing, composition, materials, schema prims."""
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
+from uberbake import errors
 from uberbake import scene as sc
 from uberbake.describe import describe_scene, format_describe
 from uberbake.settings import BakeSettings
@@ -482,3 +483,110 @@ def test_plain_stage_defaults_and_open_stage(new_stage, tmp_path):
     calls = []
     read_stage(stage, progress=lambda *a: calls.append(a))
     assert calls and calls[-1][0] in ("meshes", "lights")
+
+
+# ----------------------------------------------------------------------------- batched reading
+
+
+def _mixed_stage(s):
+    """Meshes that differ in everything a batch has to keep apart (docs/reader.md, Meshes)."""
+    pts = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0.5, 1.5, 0.2)]
+    tri = add_mesh(s, "/A_tri", pts[:3], [3], [0, 1, 2])
+    UsdGeom.PrimvarsAPI(tri).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                           UsdGeom.Tokens.vertex).Set([(0, 0), (1, 0), (1, 1)])
+    ngon = add_mesh(s, "/B_ngon", pts, [5, 3], [0, 1, 2, 4, 3, 0, 1, 2], scheme="catmullClark")
+    ngon.CreateHoleIndicesAttr([1])
+    UsdGeom.PrimvarsAPI(ngon).CreatePrimvar("uv2", Sdf.ValueTypeNames.Float2Array, UsdGeom.Tokens.faceVarying).Set(
+        [(i, -i) for i in range(8)])
+    left = unit_quad(s, "/C_left", z=1.0)
+    left.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    left.CreateNormalsAttr([(0, 0, -3)] * 4)
+    left.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    pv = UsdGeom.PrimvarsAPI(left).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.uniform)
+    pv.Set([(0.25, 0.75)])
+    mirror = add_mesh(s, "/D_mirror", pts[:4] + [(2, 0, 0)], [4, 3, 2], [0, 1, 2, 3, 1, 4, 2, 0, 1])
+    UsdGeom.Xformable(mirror).AddScaleOp().Set(Gf.Vec3f(-1, 2, 1))
+    UsdGeom.PrimvarsAPI(mirror).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                              UsdGeom.Tokens.faceVarying).Set([(i, 2 * i) for i in range(9)])
+    UsdGeom.PrimvarsAPI(mirror).CreatePrimvar("bad", Sdf.ValueTypeNames.TexCoord2fArray,
+                                              UsdGeom.Tokens.vertex).Set([(0, 0)] * 2)     # size mismatch
+    mat = _preview_material(s, "/Looks/Red", diffuse=(1, 0, 0))
+    UsdShade.MaterialBindingAPI.Apply(mirror.GetPrim())
+    sub = UsdShade.MaterialBindingAPI(mirror).CreateMaterialBindSubset("red", Vt.IntArray([1]))
+    UsdShade.MaterialBindingAPI.Apply(sub.GetPrim()).Bind(mat)
+    rot = unit_quad(s, "/E_rotated")
+    UsdGeom.Xformable(rot).AddRotateXYZOp().Set(Gf.Vec3f(30, 40, 50))
+    rot.CreateDisplayColorAttr([(0.2, 0.4, 0.6)])
+    _instanced_stage(s, n=3)
+    return s
+
+
+def test_batched_reading_matches_one_mesh_at_a_time(new_stage, monkeypatch):
+    from uberbake.usd_io import read as rd
+
+    s = _mixed_stage(new_stage())
+    together = read_stage(s)
+    assert len(together.meshes) >= 6
+    monkeypatch.setattr(rd, "BATCH_FACE_VERTICES", 1)        # every mesh is its own batch
+    alone = read_stage(s)
+    assert together.input_hash == alone.input_hash
+    assert [d.message for d in together.diagnostics] == [d.message for d in alone.diagnostics]
+    assert [m.path for m in together.materials] == [m.path for m in alone.materials]
+    for a, b in zip(together.meshes, alone.meshes):
+        for f in ("points", "triangles", "face_of_triangle", "normals", "material", "instances", "corner_fv"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{a.path}.{f}")
+        assert list(a.uv_sets) == list(b.uv_sets), a.path
+        for n in a.uv_sets:
+            np.testing.assert_array_equal(a.uv_sets[n], b.uv_sets[n], err_msg=f"{a.path}.{n}")
+        assert (a.dropped_faces, a.n_face_vertices, a.path) == (b.dropped_faces, b.n_face_vertices, b.path)
+    for f in ("tri_vertices", "tri_mesh", "tri_local", "tri_instance", "tri_material", "bounds_min", "bounds_max"):
+        np.testing.assert_array_equal(getattr(together, f), getattr(alone, f), err_msg=f)
+
+
+def test_batched_meshes_keep_their_own_primvars(new_stage):
+    s = _mixed_stage(new_stage())
+    scene = read_stage(s)
+    by = {m.path: m for m in scene.meshes}
+    a, b, c, d = by["/A_tri"], by["/B_ngon"], by["/C_left"], by["/D_mirror"]
+    assert list(a.uv_sets) == ["st"] and list(b.uv_sets) == ["uv2"] and list(d.uv_sets) == ["st"]
+    np.testing.assert_array_equal(a.uv_sets["st"], [[(0, 0), (1, 0), (1, 1)]])
+    # hole face 1 removed; the pentagon's fan corners are face vertices 0..4 (faceVarying values)
+    np.testing.assert_array_equal(b.corner_fv, [[0, 1, 2], [0, 2, 3], [0, 3, 4]])
+    np.testing.assert_array_equal(b.uv_sets["uv2"], [[(i, -i) for i in fv] for fv in b.corner_fv])
+    # left-handed: corners 1, 2 swapped; vertex normals (0,0,-3) -> unit; uniform st broadcast
+    np.testing.assert_array_equal(c.corner_fv, [[0, 2, 1], [0, 3, 2]])
+    np.testing.assert_allclose(c.normals, np.tile([0, 0, -1.0], (2, 3, 1)))
+    np.testing.assert_array_equal(c.uv_sets["st"], np.full((2, 3, 2), (0.25, 0.75), np.float32))
+    # mirrored (det < 0): corners swapped, faceVarying st follows corner_fv, the 2-vertex face dropped
+    assert np.linalg.det(d.instances[0][:3, :3]) < 0 and d.dropped_faces == 1
+    np.testing.assert_array_equal(d.corner_fv, [[0, 2, 1], [0, 3, 2], [4, 6, 5]])
+    np.testing.assert_array_equal(d.uv_sets["st"], [[(i, 2 * i) for i in fv] for fv in d.corner_fv])
+    red = [m.path for m in scene.materials].index("/Looks/Red")
+    np.testing.assert_array_equal(d.material, [-1, -1, red])
+    assert any(x.prim == "/D_mirror" and "primvar bad" in x.message for x in scene.diagnostics)
+    # world corners: every mesh's triangles, points @ M, in mesh order
+    for i, m in enumerate(scene.meshes):
+        for k, M in enumerate(m.instances):
+            sel = (scene.tri_mesh == i) & (scene.tri_instance == k)
+            want = m.points[m.triangles] @ M[:3, :3] + M[3, :3]
+            np.testing.assert_allclose(scene.tri_vertices[sel], want, atol=1e-12, err_msg=m.path)
+            np.testing.assert_array_equal(scene.tri_local[sel], np.arange(m.n_triangles))
+            np.testing.assert_array_equal(scene.tri_material[sel], m.material)
+
+
+def test_batched_first_error_in_mesh_order_wins(new_stage):
+    s = new_stage()
+    for i in range(4):
+        unit_quad(s, f"/Q{i}")
+    bad_schema = unit_quad(s, "/Q1")
+    bad_schema.GetPrim().CreateAttribute(schema.LM_TEXEL_DENSITY_SCALE, Sdf.ValueTypeNames.Float).Set(-1.0)
+    s.GetPrimAtPath("/Q3").GetAttribute("faceVertexIndices").Set([0, 1, 2, 9])
+    with pytest.raises(errors.SchemaValueError, match="Q1"):
+        read_stage(s)
+    s.GetPrimAtPath("/Q0").GetAttribute("points").Set([(0, 0, 0), (1, 0, 0), (1, float("nan"), 0), (0, 1, 0)])
+    with pytest.raises(errors.GeometryError, match="Q0.*non-finite"):
+        read_stage(s)
+    s.GetPrimAtPath("/Q0").GetAttribute("points").Set([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])
+    bad_schema.GetPrim().GetAttribute(schema.LM_TEXEL_DENSITY_SCALE).Set(1.0)
+    with pytest.raises(errors.GeometryError, match=r"Q3.*out of range \[0, 4\) \(min 0, max 9\)"):
+        read_stage(s)

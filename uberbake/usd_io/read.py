@@ -5,7 +5,8 @@
 to frozen numpy arrays: world-space triangles of every visible renderable mesh (instance
 prototypes read once), UsdPreviewSurface materials, UsdLux lights with their emitted radiance
 (docs/radiometry.md), light linking masks, and the UberBake schema prims. Mesh work is
-vectorised per mesh: there is no Python loop per face, corner or triangle.
+vectorised per batch of meshes: there is no Python loop per face, corner or triangle (docs/reader.md,
+"How meshes are read").
 """
 from __future__ import annotations
 
@@ -145,47 +146,242 @@ def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     return np.where(ok[:, None], v / np.where(ok, n, 1.0)[:, None], fb)
 
 
-def _per_corner(values: np.ndarray, interp: str, tri_vtx, tri_corner, tri_face, n_points, n_corners,
-                n_faces):
-    """Gather a primvar to (t, 3, ...) per-corner values; None when its size does not match."""
-    values = np.asarray(values)
+# Meshes are batched until their face vertices reach this many (then the batch is read).
+BATCH_FACE_VERTICES = 1 << 22
+_LM_NAMES = (schema.LM_RECEIVE, schema.LM_TEXEL_DENSITY_SCALE, schema.LM_UV_PRIMVAR, schema.LM_CASTS_SHADOWS)
+_LM_DEFAULT = (str(FALLBACKS[schema.LM_RECEIVE]), float(FALLBACKS[schema.LM_TEXEL_DENSITY_SCALE]),
+               str(FALLBACKS[schema.LM_UV_PRIMVAR] or schema.DEFAULT_LIGHTMAP_UV),
+               bool(FALLBACKS[schema.LM_CASTS_SHADOWS]))
+_INTERP_CLASS = {"vertex": 0, "varying": 0, "faceVarying": 1, "uniform": 2, "constant": 3}
+_EMPTY_PTS = np.zeros((0, 3))
+_EMPTY_INT = np.zeros(0, dtype=np.int64)
+_UV_ARRAYS: tuple = ()        # Vt.Vec2fArray, Vec2dArray, Vec2hArray (set on first use; pxr is imported lazily)
+
+
+def _offsets(n: np.ndarray) -> np.ndarray:
+    """(m,) counts -> (m + 1,) int64 start offsets (last = total)."""
+    out = np.zeros(len(n) + 1, dtype=np.int64)
+    np.cumsum(n, out=out[1:])
+    return out
+
+
+def _seg_sum(x: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """Sum of ``x`` over each segment [off[i], off[i+1]) (empty segments give 0), int64 / float."""
+    cs = np.zeros(len(x) + 1, dtype=np.float64 if x.dtype.kind == "f" else np.int64)
+    np.cumsum(x, out=cs[1:])
+    return cs[off[1:]] - cs[off[:-1]]
+
+
+def _tri_cross(P: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(t, 3) float64 (p1 - p0) x (p2 - p0) of triangles ``tri`` (t, 3) int into points ``P``
+    (p, 3) float64; the same arithmetic as ``np.cross`` (a1 b2 - a2 b1, ...), with row gathers."""
+    p0 = np.take(P, tri[:, 0], axis=0)
+    a = np.take(P, tri[:, 1], axis=0)
+    a -= p0
+    b = np.take(P, tri[:, 2], axis=0)
+    b -= p0
+    out = np.empty_like(a)
+    tmp = np.empty(len(a))
+    for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
+        np.multiply(a[:, j], b[:, k], out=out[:, i])
+        np.multiply(a[:, k], b[:, j], out=tmp)
+        out[:, i] -= tmp
+    return out
+
+
+def _size_ok(n: int, interp: str, n_points: int, n_corners: int, n_faces: int) -> bool:
+    """Whether a primvar of ``n`` values with ``interp`` fits the mesh (as documented)."""
     if interp in ("vertex", "varying"):
-        return values[tri_vtx] if len(values) == n_points else None
+        return n == n_points
     if interp == "faceVarying":
-        return values[tri_corner] if len(values) == n_corners else None
+        return n == n_corners
     if interp == "uniform":
-        if len(values) != n_faces:
-            return None
-        return np.repeat(values[tri_face][:, None], 3, axis=1)
+        return n == n_faces
     if interp == "constant":
-        if len(values) < 1:
-            return None
-        return np.broadcast_to(values[0], (len(tri_face), 3) + values.shape[1:]).copy()
-    return None
+        return n >= 1
+    return False
+
+
+def _handedness_groups(base: dict, placements) -> list[dict]:
+    """Split a mesh with several placements by the sign of det(world_from_object): a group with
+    det < 0 gets corners 1 and 2 swapped (triangles, face-vertex ids, normals, UVs together)."""
+    mats = np.stack([m for m, _ in placements]) if placements else np.zeros((0, 4, 4))
+    neg = np.linalg.det(mats[:, :3, :3]) < 0 if len(mats) else np.zeros(0, bool)
+    groups = []
+    for flip in (False, True):
+        sel = np.flatnonzero(neg == flip)
+        if len(sel) == 0:
+            continue
+        d = dict(base)
+        if flip:
+            sw = [0, 2, 1]
+            d["triangles"] = d["triangles"][:, sw]
+            d["corner_fv"] = d["corner_fv"][:, sw]
+            d["normals"] = d["normals"][:, sw]
+            d["uv_sets"] = {n: u[:, sw] for n, u in base["uv_sets"].items()}
+        d["instances"] = mats[sel]
+        d["instance_paths"] = tuple(placements[i][1] for i in sel)
+        groups.append(d)
+    return groups
+
+
+class _MeshJob:
+    """One mesh to read: the prim, where its material binding is looked up, its placements
+    [(world_from_object (4,4), instance path)], and what ``_Reader.gather_mesh`` read."""
+
+    __slots__ = ("prim", "binding", "placements", "pkey", "names", "name_list", "path", "spath", "shown", "bound",
+                 "gathered", "pts", "cnt", "idx", "holes", "left", "faceted", "nrm", "uvs", "mat", "subsets",
+                 "mesh_light", "lm", "w_geo", "w_attr", "w_mat")
+
+    def __init__(self, prim, binding, placements, pkey, names):
+        self.prim, self.binding, self.placements, self.pkey = prim, binding, placements, pkey
+        self.name_list = names                   # authored property names, in USD's order
+        self.names = frozenset(names)
+        self.path = prim.GetPath()
+        self.spath = str(self.path)
+        self.shown = self.spath if binding is prim else str(binding.GetPath())
+        self.bound = None
+        self.gathered = False
+        self.pts, self.cnt, self.idx = _EMPTY_PTS, _EMPTY_INT, _EMPTY_INT
+        self.holes = None
+        self.left = False
+        self.faceted = False
+        self.nrm = None
+        self.uvs: list = []
+        self.mat = -1
+        self.subsets: list = []
+        self.mesh_light = False
+        self.lm = None
+        self.w_geo: list = []
+        self.w_attr: list = []
+        self.w_mat: list = []
+
+
+class _World:
+    """World-space points of a batch's single-placement meshes, for the flat arrays.
+
+    Wp : (p, 3) float64 world points (rows of multi-placement meshes unused); tri_g : (t, 3)
+    batch point ids of each triangle; tri_mat : (t,) int32; toff : (m + 1,) triangle offsets;
+    lo, hi : (m, 3) world AABB of the points each mesh's triangles use (single-placement meshes
+    with triangles; other rows undefined).
+    """
+
+    __slots__ = ("Wp", "tri_g", "tri_mat", "toff", "lo", "hi")
+
+    @classmethod
+    def build(cls, P, tri_g, poff, toff, A, simple, tri_mat):
+        w = cls()
+        M = len(A)
+        lin, tr = A[:, :3, :3], A[:, 3, :3]
+        n_p = np.diff(poff)
+        t_p = np.repeat(tr, n_p, axis=0) if M > 1 else tr[0]
+        if (lin == np.eye(3)).all():                  # translations only (p @ I == p)
+            Wp = P + t_p
+        else:
+            # p @ A row by row (no BLAS call: small, and BLAS threads only contend here)
+            L = lin[0] if (lin == lin[0]).all() else np.repeat(lin, n_p, axis=0)
+            Wp = t_p + P[:, 0:1] * L[..., 0, :] + P[:, 1:2] * L[..., 1, :] + P[:, 2:3] * L[..., 2, :]
+        used = np.zeros(len(P) + 1, dtype=bool)
+        used[tri_g.reshape(-1)] = True
+        ks = np.flatnonzero(simple & (np.diff(toff) > 0))
+        w.lo = np.zeros((M, 3))
+        w.hi = np.zeros((M, 3))
+        if len(ks):
+            Ws = np.concatenate([Wp, np.zeros((1, 3))])
+            seg = np.stack([poff[ks], poff[ks + 1]], axis=1).reshape(-1)
+            if used[:-1].all():
+                lo_src, hi_src = Ws, Ws
+            else:
+                u = used[:, None]
+                lo_src, hi_src = np.where(u, Ws, np.inf), np.where(u, Ws, -np.inf)
+            w.lo[ks] = np.minimum.reduceat(lo_src, seg, axis=0)[::2]
+            w.hi[ks] = np.maximum.reduceat(hi_src, seg, axis=0)[::2]
+        w.Wp, w.tri_g, w.tri_mat, w.toff = Wp, tri_g, tri_mat, toff
+        return w
+
+
+def _hash_meshes(h: "_Hasher", records):
+    """The mesh records' part of input_hash (docs/reader.md)."""
+    for m in records:
+        h.add(m.path, m.points, m.triangles, m.normals, m.uv_sets, m.material, m.instances, m.receive,
+              m.texel_density_scale, m.lightmap_uv, m.casts_shadows)
+
+
+class _Background:
+    """Run ``fn(*args)`` on a thread when the machine has more than one core (else at once);
+    ``join`` waits and re-raises what it raised."""
+
+    def __init__(self, fn, *args):
+        self._exc = None
+        self._thread = None
+        if (os.cpu_count() or 1) > 1:
+            import threading
+
+            self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True)
+            self._thread.start()
+        else:
+            self._run(fn, args)
+
+    def _run(self, fn, args):
+        try:
+            fn(*args)
+        except BaseException as exc:  # pragma: no cover - re-raised by join
+            self._exc = exc
+
+    def join(self):
+        if self._thread is not None:
+            self._thread.join()
+        if self._exc is not None:  # pragma: no cover
+            raise self._exc
 
 
 class _Hasher:
-    """sha256 over a canonical stream of scalars, strings and arrays (dtype, shape, bytes)."""
+    """sha256 over a canonical stream of scalars, strings and arrays (dtype, shape, bytes).
+
+    Small pieces are buffered and fed to sha256 together; large arrays are fed straight from
+    their memory (no ``tobytes`` copy). The byte stream is the same either way.
+    """
+
+    _SMALL = 4096
 
     def __init__(self):
         self.h = hashlib.sha256()
+        self._buf: list[bytes] = []
+        self._n = 0
+
+    def _put(self, b: bytes):
+        self._buf.append(b)
+        self._n += len(b)
+        if self._n > 1 << 16:
+            self._flush()
+
+    def _flush(self):
+        if self._buf:
+            self.h.update(b"".join(self._buf))
+            self._buf.clear()
+            self._n = 0
 
     def add(self, *items):
         for x in items:
             if isinstance(x, np.ndarray):
                 a = np.ascontiguousarray(x)
-                self.h.update(f"A{a.dtype.str}{a.shape}".encode())
-                self.h.update(a.tobytes())
+                self._put(f"A{a.dtype.str}{a.shape}".encode())
+                if a.nbytes < self._SMALL:
+                    self._put(a.tobytes())
+                else:
+                    self._flush()
+                    self.h.update(a.reshape(-1).view(np.uint8))
             elif isinstance(x, dict):
                 for k in sorted(x):
                     self.add(str(k), x[k])
             elif isinstance(x, (tuple, list)):
-                self.h.update(f"L{len(x)}".encode())
+                self._put(f"L{len(x)}".encode())
                 self.add(*x)
             else:
-                self.h.update(f"S{x!r}|".encode())
+                self._put(f"S{x!r}|".encode())
 
     def hexdigest(self) -> str:
+        self._flush()
         return self.h.hexdigest()
 
 
@@ -207,10 +403,13 @@ class _Reader:
         self.texture_stats: dict[str, tuple] = {}
         self.unsupported: dict[str, list] = {}
         self.mesh_light_prims: set[str] = set()
+        self.subset_parents: set = set()          # Sdf.Path of every prim with a GeomSubset child
+        self._sink: list | None = None            # where warn() goes while a mesh is being read
 
     # -- diagnostics
     def warn(self, prim: str, message: str):
-        self.diagnostics.append(sc.Diagnostic("warning", str(prim), message))
+        d = sc.Diagnostic("warning", str(prim), message)
+        (self.diagnostics if self._sink is None else self._sink).append(d)
 
     def authored(self, prim, name):
         a = prim.GetAttribute(name)
@@ -229,40 +428,55 @@ class _Reader:
     # -- traversal
     def walk(self, root, base_purpose="default"):
         """Collect (meshes, instances, lights, others) under ``root`` honouring visibility
-        (invisible prunes the subtree) and purpose (authored value, else inherited)."""
+        (invisible prunes the subtree) and purpose (authored value, else inherited).
+
+        meshes : list of (prim, purpose, authored property names). The names (one USD call per
+        imageable prim) let the mesh reader skip every Get of an attribute that is not authored.
+        """
         from pxr import Usd, UsdGeom, UsdLux
 
         meshes, instances, lights, others = [], [], [], []
         purposes = {}
         it = iter(Usd.PrimRange(root, Usd.PrimDefaultPredicate))
         invisible = UsdGeom.Tokens.invisible
+        imageable, mesh_t, light_api, gprim = UsdGeom.Imageable, UsdGeom.Mesh, UsdLux.LightAPI, UsdGeom.Gprim
+        special = (schema.LIGHT_SET, schema.DOOR, schema.PROBE_VOLUME, schema.BAKE_SETTINGS)
+        time = self.time
         for prim in it:
             if prim.IsPseudoRoot():
                 continue
             path = prim.GetPath()
             purpose = purposes.get(path.GetParentPath(), base_purpose)
-            if prim.IsA(UsdGeom.Imageable):
-                img = UsdGeom.Imageable(prim)
-                if img.GetVisibilityAttr().Get(self.time) == invisible:
-                    it.PruneChildren()
-                    continue
-                pa = img.GetPurposeAttr()
-                if pa.HasAuthoredValue():
-                    purpose = str(pa.Get())
+            names = ()
+            if prim.IsA(imageable):
+                names = prim.GetAuthoredPropertyNames()
+                if "visibility" in names or "purpose" in names:
+                    img = imageable(prim)
+                    if "visibility" in names and img.GetVisibilityAttr().Get(time) == invisible:
+                        it.PruneChildren()
+                        continue
+                    pa = img.GetPurposeAttr()
+                    if "purpose" in names and pa.HasAuthoredValue():
+                        purpose = str(pa.Get())
             purposes[path] = purpose
             if prim.IsInstance():
                 instances.append((prim, purpose))
                 it.PruneChildren()
                 continue
             type_name = prim.GetTypeName()
-            if prim.HasAPI(UsdLux.LightAPI) and not prim.IsA(UsdGeom.Mesh):
+            if type_name == "Mesh":                # (a Mesh is never a light here, as below)
+                meshes.append((prim, purpose, names))
+                continue
+            if type_name == "GeomSubset":
+                self.subset_parents.add(path.GetParentPath())
+            if prim.HasAPI(light_api) and not prim.IsA(mesh_t):
                 lights.append(prim)
                 continue
-            if type_name == "Mesh" or prim.IsA(UsdGeom.Mesh):
-                meshes.append((prim, purpose))
-            elif type_name in (schema.LIGHT_SET, schema.DOOR, schema.PROBE_VOLUME, schema.BAKE_SETTINGS):
+            if prim.IsA(mesh_t):
+                meshes.append((prim, purpose, names))
+            elif type_name in special:
                 others.append(prim)
-            elif prim.IsA(UsdGeom.Gprim) and purpose in RENDER_PURPOSES:
+            elif prim.IsA(gprim) and purpose in RENDER_PURPOSES:
                 self.unsupported.setdefault(str(type_name), []).append(str(path))
         return meshes, instances, lights, others
 
@@ -546,8 +760,11 @@ class _Reader:
         return mask
 
     # -- meshes
-    def lightmap_settings(self, prim):
-        path = str(prim.GetPath())
+    def lightmap_settings(self, prim, names=None):
+        """(receive, texel_density_scale, lightmap_uv, casts_shadows), validated. ``names`` (the
+        prim's authored property names) lets a prim with none of them skip every lookup."""
+        if names is not None and not any(n in names for n in _LM_NAMES):
+            return _LM_DEFAULT
         receive = str(self.attr_or_fallback(prim, schema.LM_RECEIVE))
         if receive not in schema.RECEIVE_MODES:
             raise self.schema_error(prim, schema.LM_RECEIVE,
@@ -557,29 +774,117 @@ class _Reader:
             raise self.schema_error(prim, schema.LM_TEXEL_DENSITY_SCALE, f"must be > 0, got {dens}")
         uv = str(self.attr_or_fallback(prim, schema.LM_UV_PRIMVAR) or schema.DEFAULT_LIGHTMAP_UV)
         casts = bool(self.attr_or_fallback(prim, schema.LM_CASTS_SHADOWS))
-        del path
         return receive, dens, uv, casts
 
-    def read_mesh(self, prim, binding_prim, placements):
-        """Read one mesh prim (object space) and split it by instance handedness.
+    # Meshes are read in two steps. ``gather_mesh`` makes the USD calls of one mesh (only for
+    # attributes that are authored) and keeps its arrays as zero-copy views; ``mesh_batch`` then
+    # validates, triangulates, computes normals, expands primvars and materials per corner and
+    # transforms to world space for a whole batch of meshes at once (offset indices into
+    # concatenated arrays), and hands back per-mesh views. numpy's per-call overhead is then paid
+    # per batch, not per mesh. ``read_meshes`` drives both and keeps the per-mesh order of
+    # materials, warnings and errors exactly as a one-mesh-at-a-time reader would have it.
 
-        placements : list of (world_from_object (4,4), instance_path) per instance.
-        Returns a list of dicts (one per handedness group) with MeshData fields.
-        """
-        from pxr import UsdGeom, UsdLux
+    def gather_mesh(self, job: "_MeshJob"):
+        """USD reads of one mesh: geometry, normals and UV primvars (sizes checked), material
+        binding, GeomSubset bindings. Fills ``job``; raises nothing for bad geometry (that is
+        ``mesh_batch``'s job, so that errors come in mesh order)."""
+        from pxr import UsdGeom, UsdLux, UsdShade
 
         t = self.time
+        prim, names = job.prim, job.names
+        get = prim.GetAttribute
+        pts = get("points").Get(t) if "points" in names else None
+        cnt = get("faceVertexCounts").Get(t) if "faceVertexCounts" in names else None
+        idx = get("faceVertexIndices").Get(t) if "faceVertexIndices" in names else None
+        job.pts = np.asarray(pts).reshape(-1, 3) if pts is not None else _EMPTY_PTS
+        job.cnt = np.asarray(cnt).reshape(-1) if cnt is not None else _EMPTY_INT
+        job.idx = np.asarray(idx).reshape(-1) if idx is not None else _EMPTY_INT
+        job.gathered = True
+        n_pts, n_faces, n_corners = len(job.pts), len(job.cnt), len(job.idx)
+        if "holeIndices" in names:
+            holes = get("holeIndices").Get(t)
+            if holes is not None and len(holes):
+                job.holes = np.asarray(holes, dtype=np.int64).reshape(-1)
+        if "orientation" in names:
+            job.left = get("orientation").Get(t) == UsdGeom.Tokens.leftHanded
+        if "subdivisionScheme" in names:
+            job.faceted = get("subdivisionScheme").Get(t) == UsdGeom.Tokens.none
+        shown = job.shown
+
+        # normals: primvars:normals wins over normals (sizes are checked here, gathered later)
+        vals = interp = None
+        if "primvars:normals" in names:
+            npv = UsdGeom.Primvar(get("primvars:normals"))
+            if npv and npv.HasValue():
+                vals, interp = npv.ComputeFlattened(t), npv.GetInterpolation()
+        if vals is None and interp is None and "normals" in names:
+            vals, interp = get("normals").Get(t), UsdGeom.PointBased(prim).GetNormalsInterpolation()
+        if vals is not None and len(vals):
+            v = np.asarray(vals, dtype=np.float64).reshape(-1, 3)
+            if _size_ok(len(v), str(interp), n_pts, n_corners, n_faces):
+                job.nrm = (v, str(interp))
+            else:
+                job.w_attr.append(sc.Diagnostic("warning", shown, f"normals ({interp}) have {len(vals)} values, "
+                                                f"which does not match the mesh; computing normals"))
+
+        # UV sets: every texCoord2f/2d/2h (float2/double2/half2) primvar, in property order
+        for name in job.name_list:
+            if not name.startswith("primvars:") or name.endswith(":indices"):
+                continue
+            attr = get(name)
+            if not attr:
+                continue
+            v = attr.Get(t)
+            if not isinstance(v, _UV_ARRAYS):
+                continue
+            if name + ":indices" in names:
+                v = UsdGeom.Primvar(attr).ComputeFlattened(t)
+                if v is None:
+                    continue
+            interp = attr.GetMetadata("interpolation") or UsdGeom.Tokens.constant
+            v = np.asarray(v).reshape(-1, 2)
+            if not _size_ok(len(v), str(interp), n_pts, n_corners, n_faces):
+                job.w_attr.append(sc.Diagnostic("warning", shown, f"primvar {name[9:]} ({interp}) has {len(v)} "
+                                                f"values, which does not match the mesh; ignored"))
+                continue
+            job.uvs.append((name[9:], v, str(interp)))
+
+        # materials: mesh binding, displayColor fallback, GeomSubset bindings per face
+        self._sink = job.w_mat
+        try:
+            mat = -1
+            bound = job.bound
+            if bound is not None and bound.GetPrim().IsValid():
+                mat = self.material_for(bound.GetPrim())
+            if mat < 0 and "primvars:displayColor" in names:
+                mat = self.display_color_material(UsdGeom.Mesh(prim))
+            job.mat = mat
+            if job.path in self.subset_parents:
+                for subset in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets():
+                    sidx = subset.GetIndicesAttr().Get(t)
+                    if sidx is None:
+                        continue
+                    job.subsets.append((np.asarray(sidx, dtype=np.int64).reshape(-1),
+                                        self.bound_material(subset.GetPrim())))
+        finally:
+            self._sink = None
+        job.mesh_light = prim.HasAPI(UsdLux.MeshLightAPI)
+        if not job.mesh_light:          # a mesh light's own errors come first (see mesh_batch)
+            job.lm = self.lightmap_settings(prim, names)
+
+    def validate_mesh(self, job: "_MeshJob"):
+        """Raise the GeometryError of one mesh exactly as the checks are documented (first
+        failing check wins); called for the first mesh of a batch that fails a batched check."""
+        from pxr import UsdGeom
+
+        t = self.time
+        prim, shown = job.prim, job.shown
         mesh = UsdGeom.Mesh(prim)
-        path = str(prim.GetPath())
-        shown = str(binding_prim.GetPath())
         pts_attr, cnt_attr, idx_attr = (mesh.GetPointsAttr(), mesh.GetFaceVertexCountsAttr(),
                                         mesh.GetFaceVertexIndicesAttr())
-        pts = pts_attr.Get(t)
-        cnt = cnt_attr.Get(t)
-        idx = idx_attr.Get(t)
-        points = np.asarray(pts, dtype=np.float64).reshape(-1, 3) if pts is not None else np.zeros((0, 3))
-        counts = np.asarray(cnt, dtype=np.int64).reshape(-1) if cnt is not None else np.zeros(0, np.int64)
-        indices = np.asarray(idx, dtype=np.int64).reshape(-1) if idx is not None else np.zeros(0, np.int64)
+        points = np.asarray(job.pts, dtype=np.float64)
+        counts = np.asarray(job.cnt, dtype=np.int64)
+        indices = np.asarray(job.idx, dtype=np.int64)
         n_pts, n_faces, n_corners = len(points), len(counts), len(indices)
         if not np.all(np.isfinite(points)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(points), axis=1))[0])
@@ -597,144 +902,392 @@ class _Reader:
                 f"faceVertexIndices out of range [0, {n_pts}) (min {int(indices.min())}, max {int(indices.max())})",
                 file=_where(prim, idx_attr, t), prim=shown)
 
-        holes = mesh.GetHoleIndicesAttr().Get(t)
-        hole = np.zeros(n_faces, dtype=bool)
-        if holes is not None and len(holes):
-            h = np.asarray(holes, dtype=np.int64)
-            hole[h[(h >= 0) & (h < n_faces)]] = True
-        valid = (counts >= 3) & ~hole
-        uniform = n_faces > 0 and bool(valid.all()) and int(counts.min()) == int(counts.max())
-        if uniform:
-            # every face has the same vertex count: the fan is one template per face
-            nv = int(counts[0])
-            k = np.arange(nv - 2)
-            template = np.stack([np.zeros_like(k), k + 1, k + 2], axis=1)
-            corner = (np.arange(n_faces, dtype=np.int64)[:, None, None] * nv + template).reshape(-1, 3)
-            face = np.repeat(np.arange(n_faces, dtype=np.int64), nv - 2)
+    def check_batch(self, jobs):
+        """Batched geometry checks; the first failing mesh (in order) raises its GeometryError."""
+        if not jobs:
+            return
+        n_p = np.array([len(j.pts) for j in jobs], dtype=np.int64)
+        n_f = np.array([len(j.cnt) for j in jobs], dtype=np.int64)
+        n_c = np.array([len(j.idx) for j in jobs], dtype=np.int64)
+        bad = self._batch_bad(jobs, _offsets(n_p), _offsets(n_f), _offsets(n_c), n_p, n_c,
+                              np.concatenate([j.pts for j in jobs]) if len(jobs) > 1 else jobs[0].pts,
+                              np.concatenate([j.cnt for j in jobs]) if len(jobs) > 1 else jobs[0].cnt,
+                              np.concatenate([j.idx for j in jobs]) if len(jobs) > 1 else jobs[0].idx)
+        if bad.any():
+            self.validate_mesh(jobs[int(np.argmax(bad))])
+            raise AssertionError("batched geometry check disagrees with validate_mesh")  # pragma: no cover
+
+    @staticmethod
+    def _batch_bad(jobs, poff, foff, coff, n_p, n_c, P, counts, idx):
+        """(M,) bool: mesh fails one of the geometry checks."""
+        M = len(jobs)
+        bad = np.zeros(M, dtype=bool)
+        fin = np.isfinite(P)
+        if not fin.all():
+            bad |= _seg_sum(~fin.all(axis=1), poff) > 0
+        if len(counts) and counts.min() < 0:
+            bad |= _seg_sum(counts < 0, foff) > 0
+        bad |= _seg_sum(counts.astype(np.int64, copy=False), foff) != n_c
+        nz = np.flatnonzero(n_c > 0)
+        if len(nz):
+            lo = np.minimum.reduceat(idx, coff[nz])
+            hi = np.maximum.reduceat(idx, coff[nz])
+            bad[nz] |= (lo < 0) | (hi >= n_p[nz])
+        return bad
+
+    def mesh_batch(self, jobs):
+        """Triangulate and expand a batch of gathered meshes (module comment above).
+
+        Returns (groups, world): groups[i] = list of dicts with MeshData fields for jobs[i] (one
+        per instance handedness); world = _World for the single-placement meshes' flat arrays.
+        """
+        M = len(jobs)
+        n_p = np.array([len(j.pts) for j in jobs], dtype=np.int64)
+        n_f = np.array([len(j.cnt) for j in jobs], dtype=np.int64)
+        n_c = np.array([len(j.idx) for j in jobs], dtype=np.int64)
+        poff, foff, coff = _offsets(n_p), _offsets(n_f), _offsets(n_c)
+        if M == 1:
+            j0 = jobs[0]
+            P = np.asarray(j0.pts, dtype=np.float64)
+            counts = np.asarray(j0.cnt, dtype=np.int64)
+            idx = j0.idx
         else:
-            start = np.cumsum(counts) - counts
+            P = np.concatenate([j.pts for j in jobs], dtype=np.float64, casting="unsafe")
+            counts = np.concatenate([j.cnt for j in jobs], dtype=np.int64, casting="unsafe")
+            idx = np.concatenate([j.idx for j in jobs])
+        F, P_n = len(counts), len(P)
+        it = np.int32 if max(P_n, int(coff[-1])) < 2**31 - 1 else np.int64
+
+        # 1. geometry checks (the first failing mesh raises, with the documented message)
+        bad = self._batch_bad(jobs, poff, foff, coff, n_p, n_c, P, counts, idx)
+        if bad.any():
+            self.validate_mesh(jobs[int(np.argmax(bad))])
+            raise AssertionError("batched geometry check disagrees with validate_mesh")  # pragma: no cover
+
+        # 2. fan triangulation of every face of the batch (global face / corner / point ids)
+        hole = None
+        for k, j in enumerate(jobs):
+            if j.holes is not None:
+                if hole is None:
+                    hole = np.zeros(F, dtype=bool)
+                h = j.holes
+                hole[foff[k] + h[(h >= 0) & (h < n_f[k])]] = True
+        valid = counts >= 3
+        if hole is not None:
+            valid &= ~hole
+        all_valid = bool(valid.all())
+        uniform = F > 0 and all_valid and int(counts.min()) == int(counts.max())
+        if uniform:
+            nv = int(counts[0])
+            kk = np.arange(nv - 2, dtype=it)
+            template = np.stack([np.zeros_like(kk), kk + 1, kk + 2], axis=1)
+            corner = (np.arange(F, dtype=it)[:, None, None] * it(nv) + template).reshape(-1, 3)
+            face = np.repeat(np.arange(F, dtype=it), nv - 2)
+            tcount0 = n_f * (nv - 2)
+        else:
+            nv = 0
+            start = (np.cumsum(counts) - counts).astype(it)
             ntri = np.where(valid, counts - 2, 0)
             n_tri = int(ntri.sum())
-            face = np.repeat(np.arange(n_faces, dtype=np.int64), ntri)
-            k = np.arange(n_tri, dtype=np.int64) - np.repeat(np.cumsum(ntri) - ntri, ntri)
+            face = np.repeat(np.arange(F, dtype=it), ntri)
+            kk = np.arange(n_tri, dtype=it) - np.repeat((np.cumsum(ntri) - ntri).astype(it), ntri)
             c0 = start[face]
-            corner = np.stack([c0, c0 + k + 1, c0 + k + 2], axis=1)
-        if mesh.GetOrientationAttr().Get(t) == UsdGeom.Tokens.leftHanded:
-            corner = corner[:, [0, 2, 1]]
-        tri = indices[corner]
+            corner = np.stack([c0, c0 + kk + 1, c0 + kk + 2], axis=1)
+            tcount0 = _seg_sum(ntri, foff)
+        mesh_of_tri = np.repeat(np.arange(M, dtype=it), tcount0) if M > 1 else None
+        left = np.array([j.left for j in jobs], dtype=bool)
+        if left.any():
+            sel = left[mesh_of_tri] if M > 1 else slice(None)
+            corner[sel] = corner[sel][:, [0, 2, 1]]
+        tri_l = np.take(idx, corner)                          # (t, 3) local point ids
+        tri_g = tri_l if M == 1 else tri_l + np.repeat(poff[:-1].astype(it), tcount0)[:, None]
 
-        # degenerate triangles (zero area in object space) are dropped
-        p0 = points[tri[:, 0]]
-        cross = np.cross(points[tri[:, 1]] - p0, points[tri[:, 2]] - p0)
+        # 3. degenerate triangles (zero area in object space) are dropped
+        cross = _tri_cross(P, tri_g)
         twice_area2 = np.einsum("ij,ij->i", cross, cross)
-        ext = float(np.linalg.norm(points.max(0) - points.min(0))) if n_pts else 0.0
-        keep = twice_area2 > (1e-9 * ext) ** 4 if ext > 0 else np.zeros(len(tri), dtype=bool)
-        dropped = int(((counts < 3) & ~hole).sum())
-        if not keep.all():
-            kept_per_face = np.bincount(face[keep], minlength=n_faces)
-            dropped += int((valid & (kept_per_face == 0)).sum())
-            tri, corner, face, cross = tri[keep], corner[keep], face[keep], cross[keep]
-        if dropped:
-            self.warn(shown, f"{dropped} degenerate (zero-area or <3-vertex) face(s) dropped")
+        has_p = np.flatnonzero(n_p > 0)
+        ext = np.zeros(M)
+        if len(has_p):
+            d = np.maximum.reduceat(P, poff[has_p], axis=0) - np.minimum.reduceat(P, poff[has_p], axis=0)
+            ext[has_p] = np.sqrt(np.einsum("ij,ij->i", d, d))
+        with np.errstate(over="ignore"):
+            thr = np.where(ext > 0, (1e-9 * ext) ** 4, np.inf)
+        keep = twice_area2 > (np.repeat(thr, tcount0) if M > 1 else thr[0])
+        short = counts < 3
+        if hole is not None:
+            short &= ~hole
+        dropped = _seg_sum(short, foff) if short.any() else np.zeros(M, dtype=np.int64)
+        all_kept = bool(keep.all())
+        tri_dropped = np.zeros(M, dtype=bool)
+        if not all_kept:
+            kept_per_face = np.bincount(face[keep], minlength=F)
+            dropped = dropped + _seg_sum(valid & (kept_per_face == 0), foff)
+            tri_dropped = np.bincount(mesh_of_tri[~keep], minlength=M) > 0 if M > 1 else np.array([True])
+            tri_l, tri_g, corner, face, cross = tri_l[keep], tri_g[keep], corner[keep], face[keep], cross[keep]
+            if M > 1:
+                mesh_of_tri = mesh_of_tri[keep]
+        tcount = (np.bincount(mesh_of_tri, minlength=M) if M > 1 else np.array([len(face)])) \
+            if not all_kept else tcount0
+        toff = _offsets(tcount)
+        T = int(toff[-1])
+        mot = mesh_of_tri if M > 1 else np.zeros(T, dtype=it)          # (t,) mesh of each triangle
 
-        args = (tri, corner, face, n_pts, n_corners, n_faces)
-        normals = None
-        pvapi = UsdGeom.PrimvarsAPI(prim)
-        npv = pvapi.GetPrimvar("normals")
-        if npv and npv.HasValue():
-            vals, interp = npv.ComputeFlattened(t), npv.GetInterpolation()
+        # 4. normals (object space): authored, computed faceted (per face) or smooth (area
+        # weighted per face, summed at the points)
+        mode = np.array([0 if j.nrm is not None else (1 if j.faceted else 2) for j in jobs], dtype=np.int8)
+        normals = np.empty((T, 3, 3), dtype=np.float32)
+        if (mode > 0).any():
+            if uniform and all_kept:
+                fn_raw = cross[0::nv - 2].copy()            # sum of each face's nv - 2 triangles, in order
+                for q in range(1, nv - 2):
+                    fn_raw += cross[q::nv - 2]
+            else:
+                fn_raw = np.zeros((F, 3))
+                if T:
+                    first = np.flatnonzero(np.r_[True, face[1:] != face[:-1]])
+                    fn_raw[face[first]] = np.add.reduceat(cross, first, axis=0)
+                # meshes that are not all-one-count-and-nothing-dropped sum from +0.0 (as
+                # np.bincount does): identical values, and the same sign of zero
+                per_mesh_uniform = self._uniform_meshes(counts, valid, foff, n_f) & ~tri_dropped
+                plus0 = ~per_mesh_uniform & (mode == 1)
+                if plus0.any():
+                    fsel = np.repeat(plus0, n_f)
+                    fn_raw[fsel] += 0.0
+        m_tri = np.repeat(mode, tcount) if len(np.unique(mode)) > 1 else None   # only when mixed
+        if (mode == 1).any():
+            fn = _unit_rows(fn_raw, np.array([0.0, 0.0, 1.0])).astype(np.float32)
+            if (mode == 1).all():
+                np.take(fn, np.repeat(face, 3), axis=0, out=normals.reshape(-1, 3), mode="clip")
+            else:
+                s1 = np.flatnonzero(m_tri == 1)
+                normals[s1] = np.take(fn, face[s1], axis=0)[:, None, :]
+        if (mode != 1).any():
+            s02 = None if (mode != 1).all() else np.flatnonzero(m_tri != 1)
+            g = np.empty((T if s02 is None else len(s02), 3, 3))
+            if (mode == 2).any():
+                # smooth: per-point sum of the face normals of the faces using the point
+                sm_c = np.repeat(mode == 2, n_c)
+                idx_g = idx.astype(np.int64) + np.repeat(poff[:-1], n_c) if M > 1 else idx
+                face_of_corner = np.repeat(np.arange(F), counts)
+                if not sm_c.all():
+                    idx_g, face_of_corner = idx_g[sm_c], face_of_corner[sm_c]
+                vn = np.zeros((P_n, 3))
+                for c in range(3):
+                    vn[:, c] = np.bincount(idx_g, weights=fn_raw[face_of_corner, c], minlength=P_n)
+                s2 = np.flatnonzero(m_tri == 2) if s02 is not None or not (mode == 2).all() else None
+                if s2 is None:
+                    np.take(vn, tri_g, axis=0, out=g, mode="clip")
+                else:
+                    pos = np.searchsorted(s02, s2) if s02 is not None else s2
+                    g[pos] = np.take(vn, tri_g[s2], axis=0)
+            if (mode == 0).any():
+                specs = [(k, j.nrm[0], j.nrm[1]) for k, j in enumerate(jobs) if mode[k] == 0]
+                s0, vals = self._per_corner_batch(specs, M, mot, tri_g, corner, face, poff, coff, foff, toff)
+                if s0 is None and s02 is None:
+                    g[:] = vals
+                else:
+                    s0i = np.arange(T) if s0 is None else s0
+                    g[np.searchsorted(s02, s0i) if s02 is not None else s0i] = vals
+            cr = cross if s02 is None else cross[s02]
+            tri_n = _unit_rows(cr, np.array([0.0, 0.0, 1.0]))
+            un = _unit_rows(g.reshape(-1, 3), np.repeat(tri_n, 3, axis=0)).reshape(-1, 3, 3)
+            if s02 is None:
+                normals[:] = un
+            else:
+                normals[s02] = un
+
+        # 5. UV sets, per name over the meshes that have it
+        uv_out = {}
+        order = []
+        for k, j in enumerate(jobs):
+            for name, v, interp in j.uvs:
+                if name not in uv_out:
+                    uv_out[name] = []
+                    order.append(name)
+                uv_out[name].append((k, v, interp))
+        for name in order:
+            specs = uv_out[name]
+            s, vals = self._per_corner_batch(specs, M, mot, tri_g, corner, face, poff, coff, foff, toff)
+            vals = vals.astype(np.float32, copy=False)
+            if not np.isfinite(vals).all():
+                vals = _sanitize(vals).astype(np.float32)
+            ks = np.array([k for k, _, _ in specs])
+            uv_out[name] = (vals, _offsets(tcount[ks]), {int(k): i for i, k in enumerate(ks)}, s)
+
+        # 6. materials per triangle: the mesh's, then GeomSubset overrides per face
+        face_mat = np.repeat(np.array([j.mat for j in jobs], dtype=np.int32), n_f)
+        for k, j in enumerate(jobs):
+            for s, m in j.subsets:
+                face_mat[foff[k] + s[(s >= 0) & (s < n_f[k])]] = m
+        tri_mat = np.take(face_mat, face)
+        for k, j in enumerate(jobs):
+            if j.mesh_light:
+                path = j.path
+                self.mesh_light_prims.add(path)
+                sl = slice(toff[k], toff[k + 1])
+                tri_mat[sl] = self.mesh_light_material(j.prim, j.binding, tri_mat[sl], P[tri_g[sl]] if M > 1
+                                                       else P[tri_g], j.placements)
+            if j.lm is None:
+                j.lm = self.lightmap_settings(j.prim, j.names)
+
+        # 7. local ids, handedness of single-placement meshes, split into per-mesh views
+        simple = np.array([len(j.placements) == 1 for j in jobs], dtype=bool)
+        A = np.stack([j.placements[0][0] for j in jobs])               # (M, 4, 4) first placement
+        neg1 = simple & (np.linalg.det(A[:, :3, :3]) < 0)
+        if M > 1:
+            corner_fv = (corner - np.repeat(coff[:-1].astype(it), tcount)[:, None]).astype(np.int32, copy=False)
+            face_l = (face - np.repeat(foff[:-1].astype(it), tcount)).astype(np.int32, copy=False)
         else:
-            vals, interp = mesh.GetNormalsAttr().Get(t), mesh.GetNormalsInterpolation()
-        if vals is not None and len(vals):
-            g = _per_corner(np.asarray(vals, dtype=np.float64).reshape(-1, 3), str(interp), *args)
-            if g is None:
-                self.warn(shown, f"normals ({interp}) have {len(vals)} values, which does not match "
-                                 f"the mesh; computing normals")
-            else:
-                tri_n = _unit_rows(cross, np.array([0.0, 0.0, 1.0]))
-                normals = _unit_rows(g.reshape(-1, 3), np.repeat(tri_n, 3, axis=0)).reshape(-1, 3, 3)
-        if normals is None:
-            # area-weighted per *face* (independent of the fan triangulation)
-            if uniform and len(face) == n_faces * (nv - 2):
-                fn_raw = cross.reshape(n_faces, nv - 2, 3).sum(axis=1) if nv > 3 else cross
-            else:
-                fn_raw = np.zeros((n_faces, 3))
-                for c in range(3):
-                    fn_raw[:, c] = np.bincount(face, weights=cross[:, c], minlength=n_faces)
-            scheme = mesh.GetSubdivisionSchemeAttr().Get(t)
-            if scheme == UsdGeom.Tokens.none:
-                fn = _unit_rows(fn_raw, np.array([0.0, 0.0, 1.0])).astype(np.float32)
-                normals = np.repeat(fn[face][:, None, :], 3, axis=1)
-            else:
-                face_of_corner = np.repeat(np.arange(n_faces), counts)
-                vn = np.zeros((n_pts, 3))
-                for c in range(3):
-                    vn[:, c] = np.bincount(indices, weights=fn_raw[face_of_corner, c], minlength=n_pts)
-                g = vn[tri].reshape(-1, 3)
-                tri_n = _unit_rows(cross, np.array([0.0, 0.0, 1.0]))
-                normals = _unit_rows(g, np.repeat(tri_n, 3, axis=0)).reshape(-1, 3, 3)
-
-        uv_sets = {}
-        for pv in pvapi.GetPrimvars():
-            if str(pv.GetTypeName()) not in UV_TYPE_NAMES or not pv.HasValue():
-                continue
-            name = str(pv.GetPrimvarName())
-            vals = pv.ComputeFlattened(t)
-            if vals is None:
-                continue
-            g = _per_corner(np.asarray(vals).reshape(-1, 2), str(pv.GetInterpolation()), *args)
-            if g is None:
-                self.warn(shown, f"primvar {name} ({pv.GetInterpolation()}) has {len(vals)} values, "
-                                 f"which does not match the mesh; ignored")
-                continue
-            g = g.astype(np.float32)
-            if not np.isfinite(g).all():
-                g = _sanitize(g).astype(np.float32)
-            uv_sets[name] = g
-
-        # materials: mesh binding, GeomSubset bindings per face, displayColor fallback
-        mat = self.bound_material(binding_prim)
-        if mat < 0:
-            mat = self.display_color_material(mesh)
-        face_mat = np.full(n_faces, mat, dtype=np.int32)
-        from pxr import UsdShade
-
-        for subset in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets():
-            sidx = subset.GetIndicesAttr().Get(t)
-            if sidx is None:
-                continue
-            m = self.bound_material(subset.GetPrim())
-            s = np.asarray(sidx, dtype=np.int64)
-            face_mat[s[(s >= 0) & (s < n_faces)]] = m
-        tri_mat = face_mat[face]
-
-        if prim.HasAPI(UsdLux.MeshLightAPI):
-            self.mesh_light_prims.add(path)
-            tri_mat = self.mesh_light_material(prim, binding_prim, tri_mat, points[tri], placements)
-
-        receive, dens, lm_uv, casts = self.lightmap_settings(prim)
-        base = dict(points=points, triangles=tri.astype(np.int32), face_of_triangle=face.astype(np.int32),
-                    normals=normals.astype(np.float32, copy=False), uv_sets=uv_sets, material=tri_mat.astype(np.int32),
-                    receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv, casts_shadows=casts,
-                    dropped_faces=dropped, corner_fv=corner.astype(np.int32), n_face_vertices=int(n_corners))
-        mats = np.stack([m for m, _ in placements]) if placements else np.zeros((0, 4, 4))
-        neg = np.linalg.det(mats[:, :3, :3]) < 0 if len(mats) else np.zeros(0, bool)
+            corner_fv, face_l = corner.astype(np.int32), face.astype(np.int32)
+        triangles = tri_l.astype(np.int32, copy=False)
+        if neg1.any():
+            ft = np.repeat(neg1, tcount)
+            sw = [0, 2, 1]
+            for a in {id(a): a for a in (triangles, corner_fv, normals, tri_g)}.values():   # tri_g may be triangles
+                a[ft] = a[ft][:, sw]
+            for vals, _, _, s in uv_out.values():
+                fs = ft if s is None else ft[s]
+                vals[fs] = vals[fs][:, sw]
+        toff_l = toff.tolist()
+        poff_l = poff.tolist()
         groups = []
-        for flip in (False, True):
-            sel = np.flatnonzero(neg == flip)
-            if len(sel) == 0:
+        for k, j in enumerate(jobs):
+            t0, t1 = toff_l[k], toff_l[k + 1]
+            uv_sets = {}
+            for name, _, _ in j.uvs:
+                vals, soff, pos, _ = uv_out[name]
+                i = pos[k]
+                uv_sets[name] = vals[soff[i]:soff[i + 1]]
+            receive, dens, lm_uv, casts = j.lm
+            base = dict(points=P[poff_l[k]:poff_l[k + 1]], triangles=triangles[t0:t1],
+                        face_of_triangle=face_l[t0:t1], normals=normals[t0:t1], uv_sets=uv_sets,
+                        material=tri_mat[t0:t1], receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv,
+                        casts_shadows=casts, dropped_faces=int(dropped[k]), corner_fv=corner_fv[t0:t1],
+                        n_face_vertices=int(n_c[k]))
+            if dropped[k]:
+                j.w_geo.append(sc.Diagnostic("warning", j.shown, f"{int(dropped[k])} degenerate (zero-area or "
+                                                                 f"<3-vertex) face(s) dropped"))
+            if simple[k]:
+                base["instances"] = A[k:k + 1]
+                base["instance_paths"] = (j.placements[0][1],)
+                groups.append([base])
+            else:
+                groups.append(_handedness_groups(base, j.placements))
+        world = _World.build(P, tri_g, poff, toff, A, simple, tri_mat) if simple.any() else None
+        return groups, world
+
+    @staticmethod
+    def _uniform_meshes(counts, valid, foff, n_f):
+        """(M,) bool: the mesh has faces, all valid and all with the same vertex count."""
+        M = len(n_f)
+        out = np.zeros(M, dtype=bool)
+        nz = np.flatnonzero(n_f > 0)
+        if len(nz):
+            lo = np.minimum.reduceat(counts, foff[nz])
+            hi = np.maximum.reduceat(counts, foff[nz])
+            out[nz] = (lo == hi) & (_seg_sum(~valid, foff)[nz] == 0)
+        return out
+
+    @staticmethod
+    def _per_corner_batch(specs, M, mot, tri_g, corner, face, poff, coff, foff, toff):
+        """Gather a primvar to per-corner values over the triangles of the meshes in ``specs``.
+
+        specs : list of (mesh k, values (n, d), interpolation) in mesh order, sizes already
+            checked. Returns (sel, (n_sel, 3, d)): sel = None when every mesh of the batch is in
+            specs (all triangles, in order), else the (n_sel,) triangle ids, ascending.
+        """
+        ks = np.array([k for k, _, _ in specs], dtype=np.int64)
+        vals = [v for _, v, _ in specs]
+        V = np.concatenate(vals) if len(vals) > 1 else vals[0]
+        voff = _offsets(np.array([len(v) for v in vals], dtype=np.int64))
+        cls = np.array([_INTERP_CLASS[i] for _, _, i in specs], dtype=np.int8)
+        everyone = len(ks) == M
+        if everyone:
+            sel, n_sel, m_sel = None, int(toff[-1]), mot
+        else:
+            in_set = np.zeros(M, dtype=bool)
+            in_set[ks] = True
+            sel = np.flatnonzero(in_set[mot])
+            n_sel, m_sel = len(sel), mot[sel]
+        out = np.empty((n_sel, 3) + V.shape[1:], dtype=V.dtype)
+        # per mesh: where its values start in V minus where its points/corners/faces start
+        adj = np.zeros(M, dtype=np.int64)
+        base_off = np.stack([poff[:-1], coff[:-1], foff[:-1], np.zeros(M, np.int64)])   # by class
+        adj[ks] = voff[:-1] - base_off[cls, ks]
+        kcls = np.full(M, -1, dtype=np.int8)
+        kcls[ks] = cls
+        for c in np.unique(cls):
+            if len(np.unique(cls)) == 1:
+                rows, tri = slice(None), (slice(None) if sel is None else sel)
+                mesh = m_sel
+            else:
+                rows = np.flatnonzero(kcls[m_sel] == c)
+                tri = rows if sel is None else sel[rows]
+                mesh = m_sel[rows]
+            a = adj[mesh] if adj.any() else None
+            if c == 0:                                           # vertex / varying
+                src = tri_g[tri]
+            elif c == 1:                                         # faceVarying
+                src = corner[tri]
+            elif c == 2:                                         # uniform
+                src = np.repeat(face[tri][:, None], 3, axis=1)
+            else:                                                # constant
+                src = np.zeros((len(mesh), 3), dtype=np.int64)
+            if a is not None:
+                src = src + a[:, None]
+            if isinstance(rows, slice):
+                np.take(V, src, axis=0, out=out, mode="clip")
+            else:
+                out[rows] = np.take(V, src, axis=0)
+        return sel, out
+
+    def read_meshes(self, jobs, report):
+        """Read every mesh job in order; returns (groups per job, list of _World per job or None).
+
+        Meshes go through ``mesh_batch`` in batches of up to ``BATCH_FACE_VERTICES`` face
+        vertices; a mesh light is read alone (its emission material follows its own materials).
+        An error while gathering mesh i is raised only after the geometry of meshes 0..i is
+        checked, so the first error in mesh order wins.
+        """
+        from pxr import UsdShade, Vt
+
+        global _UV_ARRAYS
+        _UV_ARRAYS = (Vt.Vec2fArray, Vt.Vec2dArray, Vt.Vec2hArray)
+        bound = UsdShade.MaterialBindingAPI.ComputeBoundMaterials([j.binding for j in jobs])[0] if jobs else []
+        groups: list = [None] * len(jobs)
+        worlds: list = [None] * len(jobs)
+        pending: list[int] = []
+        pending_fv = 0
+
+        def flush():
+            nonlocal pending, pending_fv
+            if pending:
+                g, w = self.mesh_batch([jobs[i] for i in pending])
+                for i, gi in zip(pending, g):
+                    groups[i] = gi
+                    worlds[i] = w
+            pending, pending_fv = [], 0
+
+        for i, job in enumerate(jobs):
+            report("meshes", i, len(jobs))
+            job.bound = bound[i]
+            try:
+                self.gather_mesh(job)
+            except Exception:
+                self.check_batch([jobs[p] for p in pending] + ([job] if job.gathered else []))
+                raise
+            if job.mesh_light:
+                flush()
+                pending, pending_fv = [i], 0
+                flush()
                 continue
-            d = dict(base)
-            if flip:
-                sw = [0, 2, 1]
-                d["triangles"] = d["triangles"][:, sw]
-                d["corner_fv"] = d["corner_fv"][:, sw]
-                d["normals"] = d["normals"][:, sw]
-                d["uv_sets"] = {n: u[:, sw] for n, u in uv_sets.items()}
-            d["instances"] = mats[sel]
-            d["instance_paths"] = tuple(placements[i][1] for i in sel)
-            groups.append(d)
-        return groups
+            pending.append(i)
+            pending_fv += len(job.idx)
+            if pending_fv >= BATCH_FACE_VERTICES:
+                flush()
+        flush()
+        report("meshes", len(jobs), len(jobs))
+        return groups, worlds
 
     def mesh_light_material(self, prim, binding_prim, tri_mat, obj_tris, placements):
         """MeshLightAPI: the mesh's triangles get a copy of their material whose emissive is the
@@ -1030,47 +1583,64 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
 
     # 2. meshes (non-instanced, then prototype meshes)
     jobs = []
-    for prim, purpose in meshes:
-        if purpose in RENDER_PURPOSES:
-            jobs.append((prim, prim, [(_m4(rd.xf.GetLocalToWorldTransform(prim)), "")], None))
+    plain = [(prim, names) for prim, purpose, names in meshes if purpose in RENDER_PURPOSES]
+    if plain:
+        W = np.array([rd.xf.GetLocalToWorldTransform(prim) for prim, _ in plain], dtype=np.float64).reshape(-1, 4, 4)
+        for (prim, names), M in zip(plain, W):
+            jobs.append(_MeshJob(prim, prim, [(M, "")], None, names))
     for pkey, (pmeshes, _) in proto_content.items():
         pl = placements_of(pkey)
         if not pl:
             continue
-        for prim, purpose in pmeshes:
+        for prim, purpose, names in pmeshes:
             if purpose not in RENDER_PURPOSES:
                 continue
             M_rel = _m4(rd.xf.GetLocalToWorldTransform(prim))
             proxy_path = _reroot(str(prim.GetPath()), pkey, pl[0][1])
             proxy = stage.GetPrimAtPath(proxy_path)
             binding = proxy if proxy and proxy.IsValid() else prim
-            jobs.append((prim, binding, [(M_rel @ W, ip) for W, ip in pl], pkey))
+            jobs.append(_MeshJob(prim, binding, [(M_rel @ W, ip) for W, ip in pl], pkey, names))
 
+    mesh_groups, mesh_worlds = rd.read_meshes(jobs, report)
     mesh_records = []
     mesh_paths = []                          # per record: every instance-proxy path of the mesh
     mesh_light_paths = []
-    for j, (prim, binding, pl, pkey) in enumerate(jobs):
-        report("meshes", j, len(jobs))
-        for g in rd.read_mesh(prim, binding, pl):
+    flat_src = []                            # per record: (_World, mesh index in its batch) or None
+    batch_pos = {}
+    for job, groups, world in zip(jobs, mesh_groups, mesh_worlds):
+        rd.diagnostics.extend(job.w_geo)
+        rd.diagnostics.extend(job.w_attr)
+        rd.diagnostics.extend(job.w_mat)
+        k = batch_pos[id(world)] = batch_pos.get(id(world), -1) + 1
+        pkey, spath = job.pkey, job.spath
+        for g in groups:
             if g["triangles"].shape[0] == 0:
-                rd.warn(str(binding.GetPath()), "mesh has no triangles after reading; skipped")
+                rd.warn(job.shown, "mesh has no triangles after reading; skipped")
                 continue
             if pkey is None:
-                path, ipaths, proxies = str(prim.GetPath()), ("",) * len(g["instances"]), (str(prim.GetPath()),)
+                path, ipaths, proxies = spath, ("",) * len(g["instances"]), (spath,)
             else:
                 ipaths = g["instance_paths"]
-                proxies = tuple(_reroot(str(prim.GetPath()), pkey, ip) for ip in ipaths)
+                proxies = tuple(_reroot(spath, pkey, ip) for ip in ipaths)
                 path = proxies[0]
             g["instance_paths"] = ipaths
             if pkey is not None:
-                g["asset_path"] = _asset_path(stage, ipaths[0], str(prim.GetPath()), pkey)
+                g["asset_path"] = _asset_path(stage, ipaths[0], spath, pkey)
             mesh_records.append(sc.MeshData(path=path, prototype=pkey, **g))
+            flat_src.append((world, k) if len(job.placements) == 1 else None)
             mesh_paths.append(proxies)
-            if str(prim.GetPath()) in rd.mesh_light_prims:
+            if spath in rd.mesh_light_prims:
                 mesh_light_paths.append(proxies)
-    report("meshes", len(jobs), len(jobs))
     for tname, paths in rd.unsupported.items():
         rd.warn(paths[0], f"{len(paths)} {tname} gprim(s) are not meshes and are not baked")
+
+    # the mesh part of input_hash is fed to sha256 on a second thread (hashlib lets go of the GIL
+    # for large buffers) while the flat arrays and the lights are built; same byte stream
+    mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
+    up = str(UsdGeom.GetStageUpAxis(stage))
+    h = _Hasher()
+    h.add("uberbake-scene-v1", mpu, up, time_value)
+    hasher = _Background(_hash_meshes, h, mesh_records)
 
     # 3. flat world-space triangle arrays
     counts = [m.n_triangles * len(m.instances) for m in mesh_records]
@@ -1080,16 +1650,41 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
     tri_local = np.empty(T, dtype=np.int32)
     tri_instance = np.empty(T, dtype=np.int32)
     tri_material = np.empty(T, dtype=np.int32)
-    mesh_bounds = []
+    mesh_bounds = [None] * len(mesh_records)
     o = 0
-    for i, m in enumerate(mesh_records):
+    i = 0
+    while i < len(mesh_records):
+        src = flat_src[i]
+        if src is not None:
+            # a run of single-placement meshes of one batch: their triangles are contiguous there
+            w, k0 = src
+            j = i + 1
+            while j < len(mesh_records) and flat_src[j] is not None and flat_src[j][0] is w:
+                j += 1
+            ks = [flat_src[r][1] for r in range(i, j)]
+            t0, t1 = int(w.toff[ks[0]]), int(w.toff[ks[-1] + 1])
+            n = t1 - t0
+            sl = slice(o, o + n)
+            np.take(w.Wp, w.tri_g[t0:t1], axis=0, out=tri_vertices[sl], mode="clip")
+            cnt = np.asarray(counts[i:j])
+            tri_mesh[sl] = np.repeat(np.arange(i, j, dtype=np.int32), cnt)
+            starts = np.asarray(w.toff[ks]) - t0
+            tri_local[sl] = np.arange(n, dtype=np.int32) - np.repeat(starts.astype(np.int32), cnt)
+            tri_instance[sl] = 0
+            tri_material[sl] = w.tri_mat[t0:t1]
+            for r, kk in zip(range(i, j), ks):
+                mesh_bounds[r] = (w.lo[kk].copy(), w.hi[kk].copy())
+            o += n
+            i = j
+            continue
+        m = mesh_records[i]
         t, k = m.n_triangles, len(m.instances)
         # transform the points once per instance, then gather the corners into the flat array
         Wp = np.matmul(m.points[None], m.instances[:, :3, :3]) + m.instances[:, None, 3, :3]   # (k, v, 3)
         sl = slice(o, o + t * k)
         out = tri_vertices[sl].reshape(k, t, 3, 3)
-        for j in range(k):
-            np.take(Wp[j], m.triangles, axis=0, out=out[j])
+        for jj in range(k):
+            np.take(Wp[jj], m.triangles, axis=0, out=out[jj], mode="clip")
         tri_mesh[sl] = i
         tri_local[sl] = np.tile(np.arange(t, dtype=np.int32), k)
         tri_instance[sl] = np.repeat(np.arange(k, dtype=np.int32), t)
@@ -1097,8 +1692,9 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
         used = np.zeros(len(m.points), dtype=bool)
         used[m.triangles.reshape(-1)] = True
         wu = Wp[:, used].reshape(-1, 3)
-        mesh_bounds.append((wu.min(0), wu.max(0)))
+        mesh_bounds[i] = (wu.min(0), wu.max(0))
         o += t * k
+        i += 1
     if T:
         bounds_min = np.min([b[0] for b in mesh_bounds], axis=0)
         bounds_max = np.max([b[1] for b in mesh_bounds], axis=0)
@@ -1124,16 +1720,10 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
                                    (bounds_min, bounds_max))
     settings = rd.read_settings(by_type[schema.BAKE_SETTINGS])
 
-    mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
-    up = str(UsdGeom.GetStageUpAxis(stage))
     used = [lyr for lyr in stage.GetUsedLayers() if not lyr.anonymous]
     ids = [_layer_path(root_layer)] + sorted({_layer_path(lyr) for lyr in used} - {_layer_path(root_layer)})
 
-    h = _Hasher()
-    h.add("uberbake-scene-v1", mpu, up, time_value)
-    for m in mesh_records:
-        h.add(m.path, m.points, m.triangles, m.normals, m.uv_sets, m.material, m.instances, m.receive,
-              m.texel_density_scale, m.lightmap_uv, m.casts_shadows)
+    hasher.join()
     for mt in rd.materials:
         tex = []
         for f in (mt.diffuse_texture, mt.emissive_texture):
