@@ -309,3 +309,68 @@ def test_reproducible_chunked_and_finite():
     assert a.sh.shape == (300, 9, 3) and a.E.dtype == np.float64
     assert np.isfinite(a.E).all() and np.isfinite(a.sh).all()
     assert (a.E >= 0).all()
+
+
+def _reference_direct(light_, tracer, pts, nrm, k, rng, sh_order=1):
+    """The per-sample (bincount) estimator direct_light used before its dense rewrite."""
+    from uberbake import sampling
+    from uberbake.bake import direct as D
+
+    u = sampling.stratified_2d(pts.shape[0], k, rng)
+    wi, dist, L, pdf, valid, xl = D._SAMPLERS[light_.kind](light_, pts, u)
+    L = np.array(np.broadcast_to(L, wi.shape))
+    cos = (wi * nrm[:, None, :]).sum(-1)
+    active = valid & (pdf > 0) & (cos > 0) & (L.max(-1) > 0)
+    ri, si = np.nonzero(active)
+    o = tracer.offset(pts, nrm)[ri]
+    tfar = None
+    if xl is not None:
+        eps = 2.0 * tracer.epsilon(xl[ri, si]) + tracer.epsilon(o)
+        tfar = np.maximum(np.linalg.norm(xl[ri, si] - o, axis=-1) - eps, 0.0)
+    vis = ~tracer.occluded(o, wi[ri, si], tfar)
+    ri, si = ri[vis], si[vis]
+    w = L[ri, si] / pdf[ri, si][:, None] / k
+    c = np.maximum(cos[ri, si], 0.0)
+    Y = sh_basis(wi[ri, si], sh_order)
+    n = pts.shape[0]
+    E = np.stack([np.bincount(ri, w[:, ch] * c, minlength=n) for ch in range(3)], -1)
+    sh = np.stack([np.stack([np.bincount(ri, Y[:, j] * w[:, ch], minlength=n) for ch in range(3)], -1)
+                   for j in range(Y.shape[1])], 1)
+    return E, sh
+
+
+@pytest.mark.parametrize("kind", ["sphere", "rect", "disk"])
+def test_dense_accumulation_matches_per_sample_reference(kind):
+    # a half-blocking slab between receivers and light: visibility varies per sample
+    slab = np.array([[[-3, 0.0, 0.5], [0, 0.0, 0.5], [0, 3.0, 0.5]], [[-3, 0.0, 0.5], [0, 3.0, 0.5], [-3, 3.0, 0.5]]])
+    tracer = RayTracer(slab)
+    extra = dict(radius=0.3) if kind in ("sphere", "disk") else dict(width=0.6, height=0.4)
+    lt = light(kind, frame((0.1, 0.2, 1.0)), 2.0, **extra)
+    rng = np.random.default_rng(4)
+    pts = np.column_stack([rng.uniform(-1, 1, 200), rng.uniform(-1, 1, 200), np.zeros(200)])
+    nrm = np.tile([0.0, 0.0, 1.0], (200, 1))
+    got = direct_light([lt], [0], tracer, pts, nrm, np.zeros(200, int), n_samples=16, rng=np.random.default_rng(7))
+    E, sh = _reference_direct(lt, tracer, pts, nrm, 16, np.random.default_rng(7))
+    assert 0 < (E[:, 0] > 0).mean() < 1                    # some receivers shadowed, some lit
+    np.testing.assert_allclose(got.E, E, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(got.sh, sh, rtol=1e-10, atol=1e-14)
+
+
+def test_fused_sphere_sampler_matches_sampling_module():
+    from uberbake import sampling
+    from uberbake.bake import direct as D
+
+    lt = light("sphere", frame((0.3, -0.2, 2.0)), 1.0, radius=0.4)
+    rng = np.random.default_rng(2)
+    p = rng.uniform(-1, 1, (50, 3))
+    u = sampling.stratified_2d(50, 8, rng)
+    wi, dist, L, pdf, valid, x = D._sample_sphere(lt, p, u)
+    dc = np.array([0.3, -0.2, 2.0]) - p
+    d = np.linalg.norm(dc, axis=-1)
+    sin2 = (0.4 / d) ** 2
+    cm = np.sqrt(1 - sin2)
+    loc, pdf_ref = sampling.uniform_cone(u, cm[:, None], one_minus_cos_max=(sin2 / (1 + cm))[:, None])
+    np.testing.assert_array_equal(wi, sampling.to_world(loc, (dc / d[:, None])[:, None, :]))
+    np.testing.assert_array_equal(pdf, pdf_ref)
+    np.testing.assert_allclose(np.linalg.norm(x - np.array([0.3, -0.2, 2.0]), axis=-1), 0.4, rtol=1e-9)
+    assert L.shape == wi.shape and (L == 1.0).all()

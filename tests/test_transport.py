@@ -335,6 +335,37 @@ def test_footprint_rescue_and_lost():
     assert status[0] == 1 and valid[cols[0, 0]]
 
 
+def test_packed_table_and_fill_path_match_planar_lookup():
+    # the packed one-row-per-triangle gather and build_transport's in-place fill path must give
+    # exactly what the planar tables give, including rescued, lost and unmapped hits
+    R = 6
+    scene, atlas, texels = make_box(R, missing=(5,))
+    m = texels.index_maps[0].copy()
+    m[2:4, 2:4] = -1                                   # a hole: rescues and losses near it
+    tex = dataclasses.replace(texels, index_maps=(m,) + tuple(texels.index_maps[1:]))
+    lk = TexelLookup(atlas, tex)
+    assert lk._packed is not None
+    rng = np.random.default_rng(5)
+    n = 50_000
+    tri = rng.integers(-1, scene.n_triangles, n)
+    u = rng.random(n).astype(np.float32)
+    v = (rng.random(n) * (1 - u)).astype(np.float32)
+    got = lk.footprint(tri, u, v)
+    planar = TexelLookup(atlas, tex)
+    planar._packed = None
+    want = planar.footprint(tri, u, v)
+    for g, w_ in zip(got, want):
+        np.testing.assert_array_equal(g, w_)
+    assert set(np.unique(want[2]).tolist()) >= {0, 1, 3}
+    cols = np.empty((n, 4), np.int32)
+    w = np.empty((n, 4), np.float32)
+    status = np.empty(n, np.int8)
+    lk._footprint_into(tri.astype(np.int64), u, v, cols, w, status, tex.n)
+    np.testing.assert_array_equal(cols, np.where(want[0] >= 0, want[0], tex.n))
+    np.testing.assert_array_equal(w, want[1])
+    np.testing.assert_array_equal(status, want[2])
+
+
 # -- throughput -------------------------------------------------------------------------------------
 class _RecordingTracer:
     """Forwards to a RayTracer and keeps every batch of rays it was asked to trace."""
@@ -389,3 +420,21 @@ if __name__ == "__main__":
     args = [int(a) for a in sys.argv[1:]]
     for k, v in measure(*args).items():
         print(f"{k:>16}: {v:.4g}" if isinstance(v, float) else f"{k:>16}: {v}")
+
+
+def test_sources_false_propagates_only_the_given_light():
+    """A light set's contribution must not pick up the base's emission and sky terms."""
+    from types import SimpleNamespace
+
+    from uberbake.bake.transport import project_sh, solve_bounces
+
+    n = 5
+    zero = np.zeros((n, 3))
+    t = SimpleNamespace(emission_E=np.ones((n, 3)), sky_E=np.ones((n, 3)), emission_SH=np.ones((n, 4, 3)),
+                        sky_SH=np.ones((n, 4, 3)), n_receivers=n, n_texels=n, n_channels=5,
+                        apply=lambda L, ch=None: np.zeros((n, 1 if isinstance(ch, int) else 4, 3)))
+    r = solve_bounces(t, np.full((n, 3), 0.5), zero, max_bounces=3, tolerance=0.0, sources=False)
+    assert not r.E_total.any()
+    r = solve_bounces(t, np.full((n, 3), 0.5), zero, max_bounces=3, tolerance=0.0)
+    assert np.allclose(r.E_total, 2.0)
+    assert not project_sh(t, zero, np.zeros((n, 4, 3)), sources=False).any()

@@ -76,6 +76,18 @@ def sh_basis(dirs: np.ndarray, order: int = 1) -> np.ndarray:
 
 
 # -- light helpers -----------------------------------------------------------------
+def _absmax(x: np.ndarray) -> np.ndarray:
+    """(n, 1) float64 largest |component| of points (n, 3): ``RayTracer.epsilon`` accepts it
+    in place of the points (it reduces over the last axis) and skips a slow 3-wide reduce."""
+    a = np.abs(x)
+    return np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])[:, None]
+
+
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row dot products of (..., 3) arrays without a 3-wide ufunc reduce."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0, n, 1.0)
@@ -121,6 +133,18 @@ def shaping_factor(light, emit_dirs: np.ndarray) -> np.ndarray:
         tint = np.asarray(light.shaping_focus_tint, dtype=np.float64).reshape(3)
         out = out * (tint + (1.0 - tint) * ff[..., None])
     return out
+
+
+def _shaped_radiance(light, wi: np.ndarray) -> np.ndarray:
+    """(m, k, 3) radiance arriving along -wi (unit dirs toward the light, (m, k, 3)).
+
+    Without shaping it is a read-only broadcast of the constant radiance (no per-sample
+    array is built); otherwise radiance * ``shaping_factor(light, -wi)``.
+    """
+    Le = _light_radiance(light)
+    if float(light.shaping_cone_angle) >= 180.0 and float(light.shaping_focus) <= 0.0:
+        return np.broadcast_to(Le, wi.shape)
+    return Le * shaping_factor(light, -wi)
 
 
 @lru_cache(maxsize=8)
@@ -354,7 +378,7 @@ def _sample_rect(light, p, u):
         xa = s + u[ai, :, 0:1] * ex + u[ai, :, 1:2] * ey
         wi[ai], dist[ai], pdf[ai], ok[ai] = _area_to_solid(p[ai], xa, n_emit, 1.0 / area)
         x[ai] = xa
-    L = _light_radiance(light) * shaping_factor(light, -wi)
+    L = _shaped_radiance(light, wi)
     return wi, dist, L, pdf, ok, x
 
 
@@ -391,7 +415,7 @@ def _sample_disk(light, p, u):
     x = o + q[..., 0:1] * m3[0] + q[..., 1:2] * m3[1]
     wi, dist, pdf, ok = _area_to_solid(p, x, n_emit, 1.0 / area)
     valid = ok & front[:, None]
-    L = _light_radiance(light) * shaping_factor(light, -wi)
+    L = _shaped_radiance(light, wi)
     return wi, dist, L, pdf, valid, x
 
 
@@ -408,16 +432,28 @@ def _sample_sphere(light, p, u):
     sin2 = np.where(outside, (R / np.where(d > 0, d, 1.0)) ** 2, 0.0)
     cos_max = np.sqrt(np.maximum(0.0, 1.0 - sin2))
     omc = sin2 / (1.0 + cos_max)
-    loc, pdf = sampling.uniform_cone(u, cos_max[:, None], one_minus_cos_max=omc[:, None])
-    wi = sampling.to_world(loc, axis[:, None, :])
-    cos_t = loc[..., 2]
-    sin2_t = loc[..., 0] ** 2 + loc[..., 1] ** 2
+    # sampling.uniform_cone + to_world, fused (same arithmetic, fewer (m, k, 3) temporaries)
+    omc = np.clip(omc, 0.0, 2.0)
+    tt = u[..., 0] * omc[:, None]                     # 1 - cos
+    cos_t = 1.0 - tt
+    r = np.sqrt(np.maximum(0.0, tt * (2.0 - tt)))
+    phi = 2.0 * np.pi * u[..., 1]
+    lx = r * np.cos(phi)
+    ly = r * np.sin(phi)
+    with np.errstate(divide="ignore"):
+        pdf = np.broadcast_to(np.where(omc > 0.0, sampling.INV_2PI / np.where(omc > 0.0, omc, 1.0), np.inf)[:, None],
+                              cos_t.shape)
+    tv, bv = sampling.frame_from_normal(axis)
+    wi = np.empty(cos_t.shape + (3,))
+    for j in range(3):
+        wi[..., j] = lx * tv[:, None, j] + ly * bv[:, None, j] + cos_t * axis[:, None, j]
+    sin2_t = lx ** 2 + ly ** 2
     dist = d[:, None] * cos_t - np.sqrt(np.maximum(0.0, R * R - (d * d)[:, None] * sin2_t))
     dist = np.maximum(dist, 0.0)
     x = p[:, None, :] + wi * dist[..., None]
     valid = outside[:, None] & np.isfinite(pdf) & (pdf > 0)
     pdf = np.where(valid, pdf, 0.0)
-    L = _light_radiance(light) * shaping_factor(light, -wi)
+    L = _shaped_radiance(light, wi)
     return wi, dist, L, pdf, valid, x
 
 
@@ -437,7 +473,7 @@ def _sample_cylinder(light, p, u):
     jac = np.linalg.norm(np.cross(np.broadcast_to(dx, dphi.shape), dphi), axis=-1)
     area_pdf = np.where(jac > 0, 1.0 / np.where(jac > 0, jac, 1.0), 0.0)
     wi, dist, pdf, ok = _area_to_solid(p, x, n_w, area_pdf)
-    L = _light_radiance(light) * shaping_factor(light, -wi)
+    L = _shaped_radiance(light, wi)
     return wi, dist, L, pdf, ok, x
 
 
@@ -454,7 +490,7 @@ def _sample_distant(light, p, u):
         loc, pdf = sampling.uniform_cone(u, 1.0 - omc, one_minus_cos_max=omc)
         wi = sampling.to_world(loc, axis)
     dist = np.full((m, k), np.inf)
-    L = _light_radiance(light) * shaping_factor(light, -wi)
+    L = _shaped_radiance(light, wi)
     return wi, dist, L, pdf, np.ones((m, k), bool), None
 
 
@@ -572,29 +608,42 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
             if smp is None:
                 continue
             wi, dist, L, pdf, valid, xl = smp
-            cos = (wi * nr[:, None, :]).sum(-1)
-            active = valid & (pdf > 0) & (pr[:, None] | (cos > 0)) & (L.max(-1) > 0)
-            if not active.any():
+            m = sel.size
+            nr_ = nr[:, None, :]
+            cos = wi[..., 0] * nr_[..., 0] + wi[..., 1] * nr_[..., 1] + wi[..., 2] * nr_[..., 2]
+            active = valid & (pdf > 0) & (pr[:, None] | (cos > 0))
+            if L.strides[:2] != (0, 0):               # radiance varies per sample (shaping, texture)
+                active &= L.max(-1) > 0
+            fi = np.flatnonzero(active)               # flat (receiver, sample) index, receiver-major
+            if fi.size == 0:
                 continue
-            ri, si = np.nonzero(active)
-            o = origins[sel][ri]
-            d = wi[ri, si]
+            ri = fi // k
+            o = np.take(origins, np.take(sel, ri), axis=0)
+            d = np.take(wi.reshape(-1, 3), fi, axis=0)
             if xl is None:
                 tfar = None
             else:
-                eps = 2.0 * tr.epsilon(xl[ri, si]) + tr.epsilon(o)
-                tfar = np.maximum(np.linalg.norm(xl[ri, si] - o, axis=-1) - eps, 0.0)
+                xs = np.take(xl.reshape(-1, 3), fi, axis=0)
+                eps = 2.0 * tr.epsilon(_absmax(xs)) + tr.epsilon(_absmax(o))
+                diff = xs - o
+                tfar = np.maximum(np.sqrt(_dot3(diff, diff)) - eps, 0.0)
             blocked = tr.occluded(o, d, tfar)
-            rays += int(ri.size)
-            vis = ~blocked
-            ri, si = ri[vis], si[vis]
-            w = L[ri, si] / pdf[ri, si][:, None] / k                  # (a, 3)
-            c = np.where(pr[ri], 0.0, np.maximum(cos[ri, si], 0.0))
-            Y = sh_basis(wi[ri, si], sh_order)                         # (a, nc)
-            for ch in range(3):
-                E[s:e, ch] += np.bincount(sel[ri] - s, w[:, ch] * c, minlength=e - s)
-                for j in range(nc):
-                    sh[s:e, j, ch] += np.bincount(sel[ri] - s, Y[:, j] * w[:, ch], minlength=e - s)
+            rays += int(fi.size)
+            # dense per-sample weight: 1/(pdf k) where the sample is active and unblocked
+            wgt = np.zeros(m * k)
+            vis = fi[~blocked]
+            wgt[vis] = 1.0 / (np.take(pdf.reshape(-1), vis) * k)
+            wgt = wgt.reshape(m, k)
+            off = (wgt == 0.0)[..., None]           # inactive/blocked samples: exact zeros, so a
+            Lw = L * wgt[..., None]                 # non-finite value there cannot leak (0 * inf)
+            np.copyto(Lw, 0.0, where=off)                                  # (m, k, 3)
+            F = np.empty((m, 1 + nc, k))                                   # [cos+, Y_0, Y_1, ...]
+            F[:, 0] = np.where(pr[:, None], 0.0, np.maximum(cos, 0.0))
+            F[:, 1:] = np.moveaxis(sh_basis(wi, sh_order), -1, 1)
+            np.copyto(F, 0.0, where=np.moveaxis(off, -1, 1))
+            acc = np.matmul(F, Lw)                                         # (m, 1 + nc, 3)
+            E[sel] += acc[:, 0]
+            sh[sel] += acc[:, 1:]
         if progress is not None:
             progress(done + 1, len(ids))
     E = np.where(np.isfinite(E), E, 0.0)

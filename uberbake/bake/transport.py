@@ -263,6 +263,16 @@ class TexelLookup:
         ftab[:T][~mapped, 6:8] = -0.5     # clamps every unmapped hit onto the dummy block
         self._ftab = ftab
         self._fcols = tuple(np.ascontiguousarray(ftab[:, k]) for k in range(8))
+        # one 48-byte row per triangle (8 float32 + offset, stride, mapped as int32 bits):
+        # a hit costs one row gather instead of 11 gathers from planar tables
+        self._packed = None
+        if self._idx_dtype == np.int32:
+            pk = np.zeros((T + 1, 12), np.int32)
+            pk[:, :8] = ftab.view(np.int32)
+            pk[:, 8] = itab[:, 0]
+            pk[:, 9] = itab[:, 1]
+            pk[:T, 10] = mapped
+            self._packed = pk
         self._off = itab[:, 0].astype(self._idx_dtype)
         self._stride = itab[:, 1].astype(self._idx_dtype)
         self._mapped = np.append(mapped, False)
@@ -290,22 +300,35 @@ class TexelLookup:
         3 no lightmapped surface (tri == -1 or tri_page == -1).
         """
         tri = np.asarray(tri, dtype=np.int64)
-        u = np.asarray(u, np.float32)
-        v = np.asarray(v, np.float32)
         m = tri.shape[0]
         cols = np.empty((m, 4), np.int32)
         w = np.empty((m, 4), np.float32)
         status = np.empty(m, np.int8)
-        for a in range(0, m, _FOOTPRINT_BLOCK):      # cache-sized pieces
-            b = min(m, a + _FOOTPRINT_BLOCK)
-            self._footprint(tri[a:b], u[a:b], v[a:b], cols[a:b], w[a:b], status[a:b])
+        self._footprint_into(tri, u, v, cols, w, status, -1)
         return cols, w, status
 
-    def _footprint(self, tri, u, v, cols, w, status):
+    def _footprint_into(self, tri, u, v, cols, w, status, fill: int) -> None:
+        """``footprint`` written into caller arrays; taps without weight get column ``fill``."""
+        u = np.asarray(u, np.float32)
+        v = np.asarray(v, np.float32)
+        m = tri.shape[0]
+        for a in range(0, m, _FOOTPRINT_BLOCK):      # cache-sized pieces
+            b = min(m, a + _FOOTPRINT_BLOCK)
+            self._footprint(tri[a:b], u[a:b], v[a:b], cols[a:b], w[a:b], status[a:b], fill)
+
+    def _footprint(self, tri, u, v, cols, w, status, fill=-1):
         ts = np.where(tri >= 0, tri, self.n_triangles)
-        ax, ay, e1x, e1y, e2x, e2y, wmax, hmax = (np.take(c, ts) for c in self._fcols)
-        off = np.take(self._off, ts)
-        stride = np.take(self._stride, ts)
+        if self._packed is not None:
+            row = np.take(self._packed, ts, axis=0)                  # (m, 12) one gather
+            f = row[:, :8].view(np.float32)
+            ax, ay, e1x, e1y, e2x, e2y, wmax, hmax = (f[:, k] for k in range(8))
+            off, stride = row[:, 8], row[:, 9]
+            mapped = row[:, 10].astype(bool)
+        else:
+            ax, ay, e1x, e1y, e2x, e2y, wmax, hmax = (np.take(c, ts) for c in self._fcols)
+            off = np.take(self._off, ts)
+            stride = np.take(self._stride, ts)
+            mapped = np.take(self._mapped, ts)
         gx = np.clip(ax + u * e1x + v * e2x, -0.5, wmax)
         gy = np.clip(ay + u * e1y + v * e2y, -0.5, hmax)
         x0 = np.floor(gx)
@@ -325,17 +348,16 @@ class TexelLookup:
         w[:, 1] = fx * gy1
         w[:, 2] = gx1 * fy
         w[:, 3] = fx * fy
-        w[cols < 0] = 0.0
-        s = w.sum(1)
+        np.multiply(w, cols >= 0, out=w)               # empty pixels weigh nothing
+        s = w[:, 0] + w[:, 1] + w[:, 2] + w[:, 3]
         good = s > 1e-12
-        w /= np.where(good, s, 1.0)[:, None]
-        cols[w <= 0.0] = -1
-        mapped = np.take(self._mapped, ts)
+        w /= np.where(good, s, np.float32(1.0))[:, None]
+        np.copyto(cols, np.int32(fill) if fill >= 0 else -1, where=w <= 0.0)
         status[:] = np.where(mapped, np.where(good, 0, 2), 3)
         bad = np.flatnonzero(mapped & ~good)
         if bad.size and self.search_radius > 0:
             c, found = self._nearest(off[bad], stride[bad], gx[bad] + 0.5, gy[bad] + 0.5)
-            cols[bad, 0] = np.where(found, c, -1)
+            cols[bad, 0] = np.where(found, c, fill)
             w[bad, 0] = np.where(found, 1.0, 0.0)
             status[bad] = np.where(found, 1, 2)
 
@@ -499,6 +521,8 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
             np.multiply(dirs[..., 0], y1, out=w[:, 4])
         else:
             w[:, 1:] = np.moveaxis(sh_basis(dirs, sh_order), -1, 1) * inv[:, None, :]
+        if not np.isfinite(w).all():          # checked while the chunk is in cache
+            np.nan_to_num(w, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
         org = np.repeat(tracer.offset(pos[s0:s1], gnm[s0:s1]).astype(np.float32), N, axis=0)
         dflat = dirs.reshape(-1, 3)
         t1 = time.perf_counter()
@@ -518,15 +542,21 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         st["back_face"] += n_hit - n_front
         st["below_horizon"] += nr * N - n_traced
         tri_s = np.where(front, tri, -1)
-        c4, w4, status = lookup.footprint(tri_s, hits.u, hits.v)
-        if n_front:
-            st["unmapped"] += int(((status == 3) & front).sum())
-            st["rescued"] += int((status == 1).sum())
-            st["lost"] += int((status == 2).sum())
         a, b = s0 * N, s1 * N
-        taps[a:b] = np.where(c4 >= 0, c4, n_tex)
-        tap_w[a:b] = w4
-        del c4, w4, status
+        status = np.empty(nr * N, np.int8)
+        if taps.dtype == np.int32:
+            lookup._footprint_into(tri_s, hits.u, hits.v, taps[a:b], tap_w[a:b], status, n_tex)
+        else:
+            c4, w4, status = lookup.footprint(tri_s, hits.u, hits.v)
+            taps[a:b] = np.where(c4 >= 0, c4, n_tex)
+            tap_w[a:b] = w4
+            del c4, w4
+        if n_front:
+            cnt = np.bincount(status, minlength=4)
+            st["unmapped"] += int(cnt[3]) - (nr * N - n_front)     # non-front rays are status 3
+            st["rescued"] += int(cnt[1])
+            st["lost"] += int(cnt[2])
+        del status
         # dense terms: emission at front hits, sky at misses
         if emissive_any and n_front:
             Le = emis[np.where(front, tri, T)].reshape(nr, N, 3)
@@ -554,7 +584,7 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                       shape=(n_all, n_tex + 1), copy=False)
     st["t_assemble"] += time.perf_counter() - t4
     st["t_total"] = time.perf_counter() - t_start
-    for arr in (emission_E, emission_SH, sky_E, sky_SH, ray_w):
+    for arr in (emission_E, emission_SH, sky_E, sky_SH):
         np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     hit_fraction = st["hits"] / max(st["traced"], 1)
     return Transport(B=B, ray_w=ray_w, emission_E=emission_E, emission_SH=emission_SH, sky_E=sky_E,
@@ -576,8 +606,13 @@ def solve_bounces(transport: Transport, albedo, direct_E, *, max_bounces: int, t
         False for probes: then ``texel_L_out`` (n_texels, 3), the texels' total
         reflected radiance from their own solve, is gathered once:
         E_total = E0 + E @ texel_L_out (bounces_done = 1).
+    sources : add the transport's own sources (emission and sky seen by the gather
+        rays) to bounce 0. False for a light set's or door's contribution, which
+        propagates only its own direct light through the same operator.
     """
-    E0 = np.asarray(direct_E, np.float64).reshape(-1, 3) + transport.emission_E + transport.sky_E
+    E0 = np.asarray(direct_E, np.float64).reshape(-1, 3)
+    if sources:
+        E0 = E0 + transport.emission_E + transport.sky_E
     E0 = np.nan_to_num(E0, nan=0.0, posinf=0.0, neginf=0.0)
     energy = [float(E0.sum())]
     if not receiver_is_texel:

@@ -1,0 +1,287 @@
+"""Lightmap bake benchmark: stage times, ray throughput against raw Embree, memory per texel.
+
+For each stage (the sample stages, plus one generated level of ~100k+ texels at draft)
+a fresh subprocess runs ``bake_stage`` and reports:
+
+* texels, rays traced (gather + shadow; the rasteriser's placement rays are listed apart);
+* the bake's own ray throughput against raw Embree on the same scene and the same rays:
+  every ``RayTracer.intersect`` / ``occluded`` call of the bake is **replayed at once**
+  through the same tracer (its BVH already built, the arrays already in cache, so the
+  raw figure is if anything flattering to Embree). Definitions:
+
+    bake ray time = wall time of the ray stages (``transport``: gather sampling, trace,
+                    hit -> texel mapping, emission/sky terms, operator assembly;
+                    ``direct`` and ``light sets``: light sampling, shadow rays and
+                    accumulation), minus the replay time spent inside them;
+    raw time      = time of the replayed intersect/occluded calls of those stages;
+    ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
+
+  Bounces, encode, write, rasterise are not ray stages. Embree builds a BVH on its
+  first query; the benchmark's tracer warms it in its constructor (counted under
+  ``other`` with the gaps between stages), so neither side pays for it;
+* time per bake stage from the ``progress(stage, done, total)`` callbacks (first call
+  to last call of each stage; ``other`` = total minus the stages);
+* peak memory per texel: ``ru_maxrss`` of the subprocess at the end minus ``ru_maxrss``
+  just before the bake (after imports), over the texel count. ``--tracemalloc`` adds
+  a second subprocess per stage that reports tracemalloc's peak (numpy buffers are
+  traced), without timings.
+
+Usage:
+  python benchmarks/bake.py [--quick] [--quality draft] [--level-rooms 6x6] [--write-docs]
+                            [--tracemalloc] [--stages a.usda b.usda ...]
+``--quick``: the four sample stages only (a few seconds). ``--write-docs`` writes the
+table into docs/bake-benchmark.md between the BENCHMARK markers.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+SAMPLE_STAGES = ["stages/cornell_box.usda", "stages/two_rooms.usda", "stages/level/level.usda",
+                 "stages/furnace.usda"]
+STAGE_ORDER = ["read", "unwrap", "rasterise", "transport", "direct", "bounces", "probes", "light sets",
+               "encode", "write"]
+RAY_STAGES = ("transport", "direct", "light sets")
+DOC = os.path.join(ROOT, "docs", "bake-benchmark.md")
+BEGIN, END = "<!-- BENCHMARK:BEGIN -->", "<!-- BENCHMARK:END -->"
+
+
+def _rss_bytes() -> int:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(r) if sys.platform == "darwin" else int(r) * 1024
+
+
+# -- child: one bake ------------------------------------------------------------------------
+def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
+    import numpy as np  # noqa: F401  (imports before the memory baseline)
+
+    import uberbake.raytrace as rt
+    from uberbake.bake import direct, pipeline, transport, texels, unwrap  # noqa: F401
+    from uberbake.usd_io import read, write  # noqa: F401
+
+    # Time between two progress events is charged to one stage: the later event's stage
+    # when it reports work done (done > 0), else the earlier event's stage while that one is
+    # still open (so a stage nested in another, e.g. probes inside bounces, is split out),
+    # else "other". Rays traced (and their replay time) in the interval go to the same stage.
+    state = {"prev": None, "t": 0.0, "rays": 0, "raw": 0.0}
+    rays: dict = {}
+    raw: dict = {}
+    wall: dict = {}
+
+    def charge(stage, now):
+        wall[stage] = wall.get(stage, 0.0) + now - state["t"]
+        rays[stage] = rays.get(stage, 0) + state["rays"]
+        raw[stage] = raw.get(stage, 0.0) + state["raw"]
+        state.update(t=now, rays=0, raw=0.0)
+
+    class ReplayTracer(rt.RayTracer):
+        """A RayTracer that replays every query once more, timed, as the raw baseline."""
+
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            if self.n_triangles:          # Embree builds its BVH lazily: build it here
+                import numpy as np
+                o = np.zeros((1, 3), np.float32)
+                d = np.array([[0.0, 0.0, 1.0]], np.float32)
+                super().intersect(o, d)
+                super().occluded(o, d)
+                self.rays_traced = 0
+
+        def _replay(self, fn, o, d, tfar):
+            out = fn(o, d, tfar)
+            n = int(len(o))
+            t = time.perf_counter()
+            fn(o, d, tfar)
+            dt = time.perf_counter() - t
+            self.rays_traced -= n
+            state["rays"] += n
+            state["raw"] += dt
+            if kern["depth"]:
+                k = kern["name"]
+                kern["rays"][k] = kern["rays"].get(k, 0) + n
+                kern["raw"][k] = kern["raw"].get(k, 0.0) + dt
+            return out
+
+        def intersect(self, o, d, tfar=None):
+            return self._replay(super().intersect, o, d, tfar)
+
+        def occluded(self, o, d, tfar=None):
+            return self._replay(super().occluded, o, d, tfar)
+
+    rt.RayTracer = ReplayTracer
+
+    # The ray kernels, timed wherever they run (transport, direct, light sets, probes):
+    # the pipeline imports them at call time, so patching the module attributes is enough.
+    kern = {"depth": 0, "name": None, "rays": {}, "raw": {}, "wall": {}}
+
+    def timed(mod, fname, key):
+        fn = getattr(mod, fname)
+
+        def wrapper(*a, **k):
+            if kern["depth"]:
+                return fn(*a, **k)
+            kern["depth"], kern["name"] = 1, key
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                kern["wall"][key] = kern["wall"].get(key, 0.0) + time.perf_counter() - t
+                kern["depth"] = 0
+        setattr(mod, fname, wrapper)
+
+    timed(transport, "build_transport", "gather")
+    timed(direct, "direct_light", "shadow")
+
+    def progress(stage, done, total):
+        now = time.perf_counter()
+        prev = state["prev"]
+        if done > 0:
+            charge(stage, now)
+        elif prev is not None and prev[1] < prev[2]:
+            charge(prev[0], now)
+        else:
+            charge("other", now)
+        state["prev"] = (stage, done, total)
+
+    out = os.path.join(tempfile.mkdtemp(prefix="ubbench_"), "bake.usda")
+    if use_tracemalloc:
+        import tracemalloc
+        tracemalloc.start()
+    base_rss = _rss_bytes()
+    t0 = state["t"] = time.perf_counter()
+    rep = pipeline.bake_stage(stage_path, out, quality=quality, progress=progress)
+    charge("other", time.perf_counter())
+    total = time.perf_counter() - t0
+    peak_rss = _rss_bytes()
+    res = dict(stage=stage_path, texels=int(rep.n_texels), report_rays=int(rep.rays_traced), total_s=total,
+               rays=rays, raw_s=raw, transport_bytes=int(rep.stats.get("transport_bytes", 0)),
+               base_rss=base_rss, peak_rss=peak_rss,
+               settings={k: rep.settings[k] for k in ("gather_samples", "light_samples", "max_bounces",
+                                                      "texels_per_metre")})
+    if use_tracemalloc:
+        import tracemalloc
+        res["tracemalloc_peak"] = int(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    res["kernel"] = {k: dict(rays=kern["rays"].get(k, 0), raw_s=kern["raw"].get(k, 0.0),
+                             bake_s=kern["wall"][k] - kern["raw"].get(k, 0.0)) for k in kern["wall"]}
+    res["stage_s"] = {k: v - raw.get(k, 0.0) for k, v in wall.items() if k != "other"}
+    res["other_s"] = wall.get("other", 0.0) - raw.get("other", 0.0)
+    return res
+
+
+def _child(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", stage_path, "--quality", quality]
+    if use_tracemalloc:
+        cmd.append("--tracemalloc")
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if p.returncode != 0:
+        raise RuntimeError(f"bake of {stage_path} failed:\n{p.stderr[-4000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+# -- table ---------------------------------------------------------------------------------------
+def _summary(r: dict) -> dict:
+    kn = r["kernel"]
+    z = dict(rays=0, raw_s=0.0, bake_s=0.0)
+    g, sh = kn.get("gather", z), kn.get("shadow", z)
+    rays_bake = g["rays"] + sh["rays"]
+    t_bake = g["bake_s"] + sh["bake_s"]
+    t_raw = g["raw_s"] + sh["raw_s"]
+    out = dict(rays=rays_bake, gather=g["rays"], shadow=sh["rays"],
+               other_rays=sum(r["rays"].values()) - rays_bake,
+               bake_mrays=rays_bake / t_bake / 1e6 if t_bake > 0 else 0.0,
+               raw_mrays=rays_bake / t_raw / 1e6 if t_raw > 0 else 0.0,
+               ratio=t_raw / t_bake if t_bake > 0 else 0.0,
+               ratio_gather=g["raw_s"] / g["bake_s"] if g["bake_s"] > 0 else 0.0,
+               ratio_shadow=sh["raw_s"] / sh["bake_s"] if sh["bake_s"] > 0 else 0.0)
+    out["mem_per_texel"] = (r["peak_rss"] - r["base_rss"]) / max(r["texels"], 1)
+    out["op_per_texel"] = r["transport_bytes"] / max(r["texels"], 1)
+    return out
+
+
+def table(results: list) -> str:
+    lines = ["| stage | texels | rays gather + shadow (+ not in kernels) | bake Mray/s | raw Mray/s | ratio (gather / shadow) "
+             "| " + " | ".join(STAGE_ORDER) + " | other | total (s) | peak RSS B/texel (operator) |",
+             "|" + "---|" * (10 + len(STAGE_ORDER))]
+    for r in results:
+        s = _summary(r)
+        st = " | ".join(f"{r['stage_s'][k]:.3f}" if k in r["stage_s"] else "-" for k in STAGE_ORDER)
+        mem = f"{s['mem_per_texel']:,.0f} ({s['op_per_texel']:,.0f})"
+        if "tracemalloc_peak" in r:
+            mem += f"; tracemalloc {r['tracemalloc_peak'] / max(r['texels'], 1):,.0f}"
+        name = r.get("label") or os.path.basename(r["stage"])
+        probe = f" (+{s['other_rays'] / 1e6:.2f}M)" if s["other_rays"] else ""
+        lines.append(f"| {name} | {r['texels']:,} | {s['gather'] / 1e6:.2f}M + {s['shadow'] / 1e6:.2f}M"
+                     f"{probe} "
+                     f"| {s['bake_mrays']:.2f} | {s['raw_mrays']:.2f} "
+                     f"| **{s['ratio']:.2f}** ({s['ratio_gather']:.2f} / {s['ratio_shadow']:.2f}) "
+                     f"| {st} | {r['other_s']:.3f} | {r['total_s']:.2f} | {mem} |")
+    return "\n".join(lines)
+
+
+def write_docs(text: str) -> None:
+    body = open(DOC).read() if os.path.exists(DOC) else f"# Bake benchmark\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in body or END not in body:
+        body += f"\n{BEGIN}\n{END}\n"
+    a, rest = body.split(BEGIN, 1)
+    _, b = rest.split(END, 1)
+    open(DOC, "w").write(f"{a}{BEGIN}\n{text}\n{END}{b}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="sample stages only")
+    ap.add_argument("--quality", default="draft")
+    ap.add_argument("--level-rooms", default="6x6", help="generated level's room grid (default 6x6)")
+    ap.add_argument("--stages", nargs="*", default=None, help="stages to bake (default: the sample stages)")
+    ap.add_argument("--tracemalloc", action="store_true", help="also report tracemalloc's peak per texel")
+    ap.add_argument("--write-docs", action="store_true", help="write the table into docs/bake-benchmark.md")
+    ap.add_argument("--json", default=None, help="also dump the raw per-stage results to this file")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        print(json.dumps(run_one(a.child, a.quality, a.tracemalloc)))
+        return 0
+
+    stages = [(os.path.join(ROOT, s), None) for s in (a.stages or SAMPLE_STAGES)]
+    tmp = None
+    if not a.quick and a.stages is None:
+        from uberbake.levelgen import generate_level
+        tmp = tempfile.mkdtemp(prefix="ubbench_level_")
+        nx, nz = (int(v) for v in a.level_rooms.lower().split("x"))
+        path = os.path.join(tmp, f"level_{nx}x{nz}.usdc")
+        generate_level(path, rooms=(nx, nz))
+        stages.append((path, f"levelgen -r {nx}x{nz}"))
+    results = []
+    for path, label in stages:
+        r = _child(path, a.quality, False)
+        if a.tracemalloc:
+            r["tracemalloc_peak"] = _child(path, a.quality, True)["tracemalloc_peak"]
+        r["label"] = label
+        results.append(r)
+        print(f"  {label or os.path.basename(path)}: {r['total_s']:.1f} s", file=sys.stderr)
+    head = (f"quality `{a.quality}`; {platform.processor() or platform.machine()}, "
+            f"{os.cpu_count()} CPUs; python {platform.python_version()}; "
+            f"{time.strftime('%Y-%m-%d')}; command `python benchmarks/bake.py"
+            f"{' --quick' if a.quick else ''}{' --tracemalloc' if a.tracemalloc else ''}`")
+    text = head + "\n\n" + table(results)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(results, f, indent=1)
+    print(text)
+    if a.write_docs:
+        write_docs(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
