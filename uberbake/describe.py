@@ -89,6 +89,55 @@ def describe_scene(scene: BakeScene, settings: BakeSettings | None = None) -> di
         "lightmap_texels": float(texels),
         "diagnostics": [{"severity": d.severity, "prim": d.prim, "message": d.message} for d in scene.diagnostics],
         "input_hash": scene.input_hash,
+        "plan": bake_plan(scene, settings, texels),
+    }
+
+
+# Throughput figures measured on this kind of machine (docs/bake-benchmark.md),
+# used only for the estimate inspect prints.
+_RAYS_PER_SECOND = 1.5e6
+
+
+def bake_plan(scene: BakeScene, settings: BakeSettings, texels: float) -> dict:
+    """What a bake of ``scene`` will compute and why: passes, receivers, rays, time and memory.
+
+    A pass runs only when the scene asks for it (``reason`` says what asked); the
+    estimates use the settings' sample counts and the measured ray throughput.
+    """
+    from uberbake.bake.pipeline import estimate_memory
+
+    n_tex = int(round(texels))
+    dyn = [s for s in scene.light_sets if s.dynamic]
+    in_dyn = {i for s in dyn for i in s.lights if scene.lights[i].kind != "dome"}
+    base_lights = [i for i in range(len(scene.lights)) if i not in in_dyn and scene.lights[i].kind != "dome"]
+    local_meshes = [m.path for m in scene.meshes if m.receive == "localGrid"]
+    vols = {"local": [v.path for v in scene.probe_volumes if v.kind == "local"],
+            "global": [v.path for v in scene.probe_volumes if v.kind == "global"]}
+    gather = n_tex * settings.gather_samples
+    shadow = n_tex * settings.light_samples * len(base_lights)
+    passes = [
+        {"pass": "lightmap", "runs": n_tex > 0, "receivers": n_tex, "rays": int(gather + shadow),
+         "reason": f"{sum(m.receive == 'lightmap' for m in scene.meshes)} lightmapped meshes"},
+        {"pass": "light sets", "runs": bool(dyn), "sets": len(dyn),
+         "reason": (f"{len(dyn)} dynamic UberLightSet prims" if dyn else "no dynamic light set")},
+        {"pass": "doors", "runs": bool(scene.doors), "doors": len(scene.doors),
+         "reason": (f"{len(scene.doors)} UberDoor prims" if scene.doors else "no door")},
+        {"pass": "local grids", "runs": bool(vols["local"] or local_meshes),
+         "reason": (f"{len(vols['local'])} local volumes, {len(local_meshes)} localGrid meshes"
+                    if vols["local"] or local_meshes else "no local probe volume or localGrid mesh")},
+        {"pass": "global grid", "runs": bool(vols["global"]),
+         "reason": (f"{len(vols['global'])} global volumes" if vols["global"] else "no global probe volume")},
+    ]
+    rays = gather + shadow
+    # each dynamic set or door costs about its share of shadow rays plus a bounce pass
+    rays += (len(dyn) + len(scene.doors)) * 0.25 * gather
+    return {
+        "quality": settings.quality, "gather_samples": settings.gather_samples,
+        "light_samples": settings.light_samples, "max_bounces": settings.max_bounces,
+        "sh_order": settings.sh_order, "encoding": settings.encoding,
+        "passes": passes, "estimated_rays": int(rays),
+        "estimated_seconds": float(rays / _RAYS_PER_SECOND),
+        "estimated_peak_bytes": int(estimate_memory(n_tex, settings)),
     }
 
 
@@ -126,4 +175,14 @@ def format_describe(d: dict) -> str:
     out.append(f"diagnostics ({len(d['diagnostics'])})")
     for g in d["diagnostics"]:
         out.append(f"  {g['severity']}: <{g['prim']}> {g['message']}")
+    plan = d.get("plan")
+    if plan:
+        out.append(f"bake plan ({plan['quality']}: {plan['gather_samples']} gather rays, "
+                   f"{plan['light_samples']} light samples, <= {plan['max_bounces']} bounces, "
+                   f"{plan['encoding']}, SH order {plan['sh_order']})")
+        for p in plan["passes"]:
+            out.append(f"  {'runs' if p['runs'] else 'skips':<5} {p['pass']:<12} {p['reason']}")
+        row("estimated rays", f"{plan['estimated_rays']:,}")
+        row("estimated time", f"{plan['estimated_seconds']:.0f} s (at {_RAYS_PER_SECOND / 1e6:.1f} Mrays/s)")
+        row("estimated peak memory", f"{plan['estimated_peak_bytes'] / 2**30:.2f} GiB")
     return "\n".join(out)
