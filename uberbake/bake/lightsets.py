@@ -25,7 +25,6 @@ import numpy as np
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 CULL = 1e-6
-VIS_RAYS = 8       # rays per receiver and light of the visibility pre-pass
 
 
 @dataclass
@@ -126,22 +125,43 @@ def _light_centre_radius(light):
     return M[3, :3], float(r) * scale
 
 
-def visible_candidates(light, tracer, points, normals, rng) -> np.ndarray:
-    """(n,) bool: receivers from which some of VIS_RAYS rays to the light's bounding
-    sphere arrive unblocked, or that lie within it. A cheap conservative pre-pass:
-    receivers it rejects are fully shadowed from the whole sphere at these samples.
-    Distant and dome lights: everything."""
+def light_points(light) -> np.ndarray:
+    """(m, 3) world points spread over a light's emitting shape (for visibility pre-passes).
+
+    rect: centre, corners, edge midpoints; disk: centre and 8 rim points at 0.95 r;
+    sphere: centre and 6 points at 0.95 r along the local axes; cylinder: 5 points
+    along its axis and 4 on its surface at the middle.
+    """
+    M = np.asarray(light.world_from_light, np.float64)
+    if light.kind == "rect":
+        w, h = 0.5 * light.width, 0.5 * light.height
+        g = np.array([[x, y, 0.0] for x in (-w, 0.0, w) for y in (-h, 0.0, h)])
+    elif light.kind == "disk":
+        a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        r = 0.95 * light.radius
+        g = np.vstack([[0.0, 0.0, 0.0], np.c_[r * np.cos(a), r * np.sin(a), np.zeros(8)]])
+    elif light.kind == "sphere":
+        r = 0.95 * light.radius
+        g = np.vstack([[0.0, 0.0, 0.0], r * np.eye(3), -r * np.eye(3)])
+    else:  # cylinder along local X
+        L, r = 0.5 * light.length, 0.95 * light.radius
+        g = np.vstack([np.c_[np.linspace(-L, L, 5), np.zeros(5), np.zeros(5)],
+                       [[0, r, 0], [0, -r, 0], [0, 0, r], [0, 0, -r]]])
+    return g @ M[:3, :3] + M[3, :3]
+
+
+def visible_candidates(light, tracer, points, normals, rng=None) -> np.ndarray:
+    """(n,) bool: receivers that see at least one of ``light_points(light)`` unblocked (or
+    lie next to the light). Receivers it rejects are shadowed from every sample point
+    spread over the light's shape. Distant and dome lights: everything."""
     n = points.shape[0]
     if light.kind in ("distant", "dome") or n == 0:
         return np.ones(n, bool)
     c, r = _light_centre_radius(light)
-    k = VIS_RAYS
-    u = rng.normal(size=(n, k, 3))
-    u /= np.maximum(np.linalg.norm(u, axis=2, keepdims=True), 1e-12)
-    u[:, 0] = 0.0                                        # one ray to the centre
-    target = c[None, None, :] + 0.9 * r * u              # points inside the sphere
+    target = light_points(light)                         # (k, 3)
+    k = target.shape[0]
     o = tracer.offset(points, normals)
-    v = target - o[:, None, :]
+    v = target[None, :, :] - o[:, None, :]
     dist = np.linalg.norm(v, axis=2)
     d = v / np.maximum(dist[..., None], 1e-30)
     facing = np.einsum("nkj,nj->nk", d, normals) > -1e-3
@@ -286,38 +306,29 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> Se
     runtime = [i for i in ids if scene.lights[i].direct != "baked"]
     rng = np.random.default_rng(np.random.SeedSequence(settings.seed, spawn_key=(7, seed_key)))
 
-    # receivers the set's lights can reach: an unoccluded bound, then a few rays
-    bound = np.zeros(n)
-    for i in ids:
-        bound += irradiance_bound(scene.lights[i], tex.position)
-    cand = np.flatnonzero(bound > CULL * bound.max()) if bound.max() > 0 else np.zeros(0, np.int64)
-    if cand.size:
-        seen = np.zeros(cand.size, bool)
-        for i in ids:
-            tracer = ctx.shadow_tracers.get(i, ctx.tracer)
-            seen |= visible_candidates(scene.lights[i], tracer, tex.position[cand],
-                                       tex.geo_normal[cand].astype(np.float64), rng)
-        vis_rays = int(cand.size) * VIS_RAYS * len(ids)
-        cand = cand[seen]
-    else:
-        vis_rays = 0
+    from uberbake.bake.culling import direct_culled
 
     nc = (settings.sh_order + 1) ** 2
     E_b = np.zeros((n, 3))
     sh_b = np.zeros((n, nc, 3))
     E_r = np.zeros((n, 3))
-    rays = vis_rays
-    for group, E_acc, sh_acc in ((baked, E_b, sh_b), (runtime, E_r, None)):
-        if not group or cand.size == 0:
+    rays = 0
+    pairs = 0
+    for group, is_baked in ((baked, True), (runtime, False)):
+        if not group:
             continue
-        d = direct_light(scene.lights, group, ctx.tracer, tex.position[cand], tex.normal[cand],
-                         ctx.receiver_mesh[cand], n_samples=settings.light_samples, rng=rng,
-                         shadow_tracers=ctx.shadow_tracers, sh_order=settings.sh_order,
-                         geo_normals=tex.geo_normal[cand], include_dome=False)
-        E_acc[cand] = d.E
-        if sh_acc is not None:
-            sh_acc[cand] = d.sh[:, :nc]
-        rays += d.rays
+        dE, dsh, drays, dpairs, _ = direct_culled(scene.lights, group, ctx.tracer, tex.position, tex.normal,
+                                               ctx.receiver_mesh, n_samples=settings.light_samples, rng=rng,
+                                               shadow_tracers=ctx.shadow_tracers, sh_order=settings.sh_order,
+                                               geo_normals=tex.geo_normal)
+        if is_baked:
+            E_b += dE
+            sh_b += dsh
+        else:
+            E_r += dE
+        rays += drays
+        pairs += dpairs
+    cand = np.flatnonzero(np.any(E_b + E_r > 0, axis=1))
     src = E_b + E_r
     # one regional series expansion gives both the "direct + two bounces" value
     # that decides where the set is stored and the full solution that is stored

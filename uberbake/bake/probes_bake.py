@@ -461,10 +461,13 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
         ids = [i for i in ids if scene.lights[i].kind != "dome"]
         if not ids:
             continue
-        d = direct_light(scene.lights, ids, tracer, positions, zeros, recv_mesh, n_samples=settings.light_samples,
-                         rng=light_rng, shadow_tracers=shadow_tracers, sh_order=1, include_dome=False)
-        acc += d.sh[:, :4]
-        stats["rays_direct"] += int(d.rays)
+        from uberbake.bake.culling import direct_culled
+
+        _, dsh, drays, _, _ = direct_culled(scene.lights, ids, tracer, positions, zeros, recv_mesh,
+                                         n_samples=settings.light_samples, rng=light_rng,
+                                         shadow_tracers=shadow_tracers, sh_order=1)
+        acc += dsh[:, :4]
+        stats["rays_direct"] += int(drays)
 
     N = int(n_rays or settings.gather_samples)
     radiance = ProbeRadiance(scene, atlas, texels, texel_L_out, sky)
