@@ -30,6 +30,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from uberbake import sampling
+from uberbake.bake.error import strata_variance
 from uberbake.errors import LightError
 
 # Shadow rays per occluded() call (receivers are chunked to stay below this).
@@ -52,11 +53,16 @@ class DirectResult:
         hemisphere of the normal only; the whole sphere for probe receivers),
         nc = (sh_order + 1)^2, order [Y00, Y1-1, Y10, Y11, ...].
     rays : number of shadow rays traced.
+    E_var : (n, 3) float64 estimated variance of ``E`` from the spread of its own
+        samples (sum over lights, each light's samples being an independent
+        stream), by ``error.strata_variance`` (2 x 2 block contrasts of the
+        stratified samples). 0 for probes and for delta lights (one exact ray).
     """
 
     E: np.ndarray
     sh: np.ndarray
     rays: int
+    E_var: np.ndarray | None = None
 
 
 # -- SH ---------------------------------------------------------------------------
@@ -570,6 +576,7 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
     gn = normals if geo_normals is None else np.asarray(geo_normals, np.float64).reshape(-1, 3)
     nc = (int(sh_order) + 1) ** 2
     E = np.zeros((n, 3))
+    E_var = np.zeros((n, 3))
     sh = np.zeros((n, nc, 3))
     rays = 0
     k_req = max(int(n_samples), 1)
@@ -644,8 +651,12 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
             acc = np.matmul(F, Lw)                                         # (m, 1 + nc, 3)
             E[sel] += acc[:, 0]
             sh[sel] += acc[:, 1:]
+            if k > 1 or not _is_delta(light):
+                g = Lw * (F[:, 0] * k)[..., None]                          # (m, k, 3) cos L / pdf
+                E_var[sel] += strata_variance(g)
         if progress is not None:
             progress(done + 1, len(ids))
     E = np.where(np.isfinite(E), E, 0.0)
     sh = np.where(np.isfinite(sh), sh, 0.0)
-    return DirectResult(E=E, sh=sh, rays=rays)
+    E_var = np.where(np.isfinite(E_var), E_var, 0.0)
+    return DirectResult(E=E, sh=sh, rays=rays, E_var=E_var)

@@ -32,7 +32,8 @@ TRANSIENT_BYTES = 256 << 20
 
 
 def bytes_per_ray(sh_order: int = 1) -> int:
-    return 4 * (4 + 4) + 4 + 4 * (1 + (sh_order + 1) ** 2)
+    # + 3 B/ray each for the emission and sky contrasts of the error estimate
+    return 4 * (4 + 4) + 4 + 4 * (1 + (sh_order + 1) ** 2) + 6
 
 
 def _noop(*_a, **_k):
@@ -189,17 +190,22 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     E_baked = np.zeros((texels.n, 3))
     sh_baked = np.zeros((texels.n, nc, 3))
     E_rt = np.zeros((texels.n, 3))
+    E_var = np.zeros((texels.n, 3))
     rays = 0
+    from uberbake.bake.culling import direct_culled
+
     for ids, E_acc, sh_acc in ((baked, E_baked, sh_baked), (runtime, E_rt, None)):
         if not ids:
             continue
-        d = direct_light(scene.lights, ids, tracer, texels.position, texels.normal, receiver_mesh,
-                         n_samples=settings.light_samples, rng=light_rng, shadow_tracers=shadow_tracers,
-                         sh_order=settings.sh_order, geo_normals=texels.geo_normal, include_dome=False)
-        E_acc += d.E
+        dE, dsh, drays, _, dvar = direct_culled(scene.lights, ids, tracer, texels.position, texels.normal,
+                                                receiver_mesh, n_samples=settings.light_samples, rng=light_rng,
+                                                shadow_tracers=shadow_tracers, sh_order=settings.sh_order,
+                                                geo_normals=texels.geo_normal)
+        E_acc += dE
         if sh_acc is not None:
-            sh_acc += d.sh[:, :nc]
-        rays += d.rays
+            sh_acc += dsh
+            E_var += dvar
+        rays += drays
     progress("direct", 1, 1)
 
     # solve_bounces adds the transport's own sources (emission and sky hits) to
@@ -229,6 +235,11 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     progress("bounces", 1, 1)
     E = np.maximum(finite_or_raise("irradiance", E), 0.0)
     finite_or_raise("SH", sh)
+    # the bake's own error estimate, from the spread of its samples (docs/error-estimate.md)
+    from uberbake.bake.error import estimate_texel_error
+
+    se, error_summary = estimate_texel_error(transport, res.L_out, E_var, E=E, texels=texels,
+                                             include_sky=not dome_runtime, per_bounce_energy=res.per_bounce_energy)
     t_base = time.perf_counter() - t_base0
 
     # Dynamic light sets: their direct light, propagated through the same operator.
@@ -276,12 +287,15 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
         "hit_fraction": float(getattr(transport, "hit_fraction", 0.0)),
         "seconds_base": float(t_base),
         "seconds_sets": float(t_sets),
+        "error_estimate": error_summary,
     }
+    if "relative_error_estimate" in error_summary:
+        stats["relative_error_estimate"] = float(error_summary["relative_error_estimate"])
     if probes is not None:
         stats["probes"] = probes.stats
         stats["llg_probes"] = int(sum(len(g.positions) for g, _, _ in probes.local))
         stats["glg_probes"] = int(sum(len(g.positions) for g, _ in probes.global_))
-    return dict(atlas=atlas, texels=texels, E=E, sh=base_sh, pages=pages, contributions=contributions,
+    return dict(atlas=atlas, texels=texels, E=E, se=se, sh=base_sh, pages=pages, contributions=contributions,
                 rays_traced=int(tracer.rays_traced + rays), bounces_done=int(res.bounces_done),
                 per_bounce_energy=[float(e) for e in res.per_bounce_energy], stats=stats,
                 warnings=tuple(warnings), context=ctx, probes=probes)

@@ -56,7 +56,8 @@ class BakeReport:
             lines.append(f"  {c.kind:<10}  {c.path}: {c.n_receivers:,} receivers stored "
                          f"({c.dropped_fraction * 100:.2f}% of its energy dropped), {c.seconds:.2f}s")
         if "relative_error_estimate" in self.stats:
-            lines.append(f"  est. error  {self.stats['relative_error_estimate'] * 100:.2f}% RMS relative (1 sigma)")
+            lines.append(f"  est. error  {self.stats['relative_error_estimate'] * 100:.2f}% nRMSE "
+                         "(1 sigma, sampling noise only)")
         if t:
             total = sum(t.values())
             lines.append("  time        " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()) + f"; total {total:.2f}s")

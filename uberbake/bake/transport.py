@@ -62,6 +62,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from uberbake.bake.error import contrast_plan, strata_contrasts
 from uberbake.encode.sh import n_coeffs, sh_basis
 from uberbake.sampling import frame_from_normal, stratified_2d
 
@@ -95,6 +96,11 @@ class Transport:
     rays_traced : rays actually traced.
     hit_fraction : fraction of traced rays that hit a triangle (front or back).
     sh_order : 1 (4 coefficients) or 2 (9).
+    emission_contrast, sky_contrast : (n_recv, n_blocks, 3) float32 or None (no
+        emission / no sky): the stratification block contrasts
+        (``error.contrast_plan(n_rays)``) of the per-ray irradiance estimates
+        ``cos/pdf * Le`` and ``cos/pdf * sky`` (3 B/ray each); ``error.gather_variance``
+        adds the reflected part's contrasts to them for the error estimate.
     stats : dict of counts (traced, hits, escaped, back_face, unmapped, rescued,
         lost, below_horizon) and timings in seconds (t_sample, t_trace, t_map,
         t_assemble, t_total).
@@ -116,6 +122,8 @@ class Transport:
     hit_fraction: float
     sh_order: int = 1
     stats: dict = field(default_factory=dict)
+    emission_contrast: np.ndarray | None = None
+    sky_contrast: np.ndarray | None = None
 
     @property
     def n_receivers(self) -> int:
@@ -488,6 +496,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     emission_SH = np.zeros((n, nc, 3))
     sky_E = np.zeros((n, 3))
     sky_SH = np.zeros((n, nc, 3))
+    n_blocks = contrast_plan(N)[0].shape[0]
+    emission_con = np.zeros((n, n_blocks, 3), np.float32) if emissive_any else None
+    sky_con = np.zeros((n, n_blocks, 3), np.float32) if sky is not None else None
     st = dict(traced=0, hits=0, escaped=0, back_face=0, unmapped=0, rescued=0, lost=0, below_horizon=0,
               t_sample=0.0, t_trace=0.0, t_map=0.0, t_assemble=0.0)
     progress("transport", 0, n)
@@ -563,6 +574,7 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
             res = np.matmul(w, Le)
             emission_E[s0:s1] = res[:, 0]
             emission_SH[s0:s1] = res[:, 1:]
+            emission_con[s0:s1] = strata_contrasts(Le * (np.float32(N) * w[:, 0])[..., None], N)
         if sky is not None:
             miss = ~hit if above is None else (~hit & above.ravel())
             mi = np.flatnonzero(miss)
@@ -572,6 +584,7 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                 res = np.matmul(w, Ls.reshape(nr, N, 3))
                 sky_E[s0:s1] = res[:, 0]
                 sky_SH[s0:s1] = res[:, 1:]
+                sky_con[s0:s1] = strata_contrasts(Ls.reshape(nr, N, 3) * (np.float32(N) * w[:, 0])[..., None], N)
         t3 = time.perf_counter()
         st["t_sample"] += t1 - t0
         st["t_trace"] += t2 - t1
@@ -584,12 +597,13 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                       shape=(n_all, n_tex + 1), copy=False)
     st["t_assemble"] += time.perf_counter() - t4
     st["t_total"] = time.perf_counter() - t_start
-    for arr in (emission_E, emission_SH, sky_E, sky_SH):
-        np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    for arr in (emission_E, emission_SH, sky_E, sky_SH, emission_con, sky_con):
+        if arr is not None:
+            np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     hit_fraction = st["hits"] / max(st["traced"], 1)
     return Transport(B=B, ray_w=ray_w, emission_E=emission_E, emission_SH=emission_SH, sky_E=sky_E,
                      sky_SH=sky_SH, n_rays=N, rays_traced=int(st["traced"]), hit_fraction=float(hit_fraction),
-                     sh_order=sh_order, stats=st)
+                     sh_order=sh_order, stats=st, emission_contrast=emission_con, sky_contrast=sky_con)
 
 
 # -- bounces and SH --------------------------------------------------------------------------

@@ -238,6 +238,8 @@ def _stats(scene, result) -> dict:
         "secondsWithoutSets": float(st.get("seconds_base", 0.0)),
         "secondsWithSets": float(st.get("seconds_base", 0.0) + st.get("seconds_sets", 0.0)),
         "setReceivers": int(sum(c.n_receivers for c in contributions)),
+        "relativeErrorEstimate": float(st.get("relative_error_estimate", 0.0)),
+        "bounceTailEstimate": float(st.get("error_estimate", {}).get("bounce_tail_estimate", 0.0)),
     }
 
 
