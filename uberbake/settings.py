@@ -11,9 +11,11 @@ from dataclasses import dataclass, replace
 
 PRESETS = {
     # gather rays per receiver, light samples per light per receiver, max bounces, texels per metre
-    "draft": dict(gather_samples=64, light_samples=16, max_bounces=2, texels_per_metre=4.0),
-    "medium": dict(gather_samples=256, light_samples=64, max_bounces=4, texels_per_metre=8.0),
-    "high": dict(gather_samples=1024, light_samples=128, max_bounces=8, texels_per_metre=16.0),
+    # max_bounces draft/medium 2/4 -> 8, high 8 -> 16: truncation bias dominated their error and
+    # put them off the time/error frontier; bounces are cheap (docs/accuracy.md)
+    "draft": dict(gather_samples=64, light_samples=16, max_bounces=8, texels_per_metre=4.0),
+    "medium": dict(gather_samples=256, light_samples=64, max_bounces=8, texels_per_metre=8.0),
+    "high": dict(gather_samples=1024, light_samples=128, max_bounces=16, texels_per_metre=16.0),
     "ultra": dict(gather_samples=4096, light_samples=512, max_bounces=16, texels_per_metre=32.0),
 }
 DEFAULT_QUALITY = "medium"
@@ -24,7 +26,7 @@ class BakeSettings:
     quality: str = DEFAULT_QUALITY
     gather_samples: int = 256
     light_samples: int = 64
-    max_bounces: int = 4
+    max_bounces: int = 8
     bounce_tolerance: float = 1e-4     # stop when a bounce adds less than this fraction
     texels_per_metre: float = 8.0
     seed: int = 0
