@@ -135,3 +135,62 @@ def test_cli_sample_weights(dyn, tmp_path, capsys):
     assert "Nope" in capsys.readouterr().err
     assert main(["sample", out, "--points", str(pts), "--weights", "S0=abc"]) == 1
     assert main(["sample", out, "--points", str(pts), "--weights", "S0=1", "--base"]) == 2
+
+
+def test_light_in_two_sets_first_wins(tmp_path):
+    from pxr import Usd
+
+    from uberbake.usd_io import authoring
+
+    path = bs.room_with_sets(tmp_path)
+    st = Usd.Stage.Open(path)
+    authoring.add_lights_to_set(st.GetPrimAtPath("/World/Sets/S1"), ["/World/Lights/L0"])
+    authoring.define_light_set(st, "/World/Sets/Empty", [])
+    st.Save()
+    rep = bake_stage(path, str(tmp_path / "b.usda"), quality="draft")
+    msgs = [d.message for d in rep.diagnostics]
+    assert any("two dynamic light sets" in m and "/World/Sets/S0" in m for m in msgs)
+    assert any("no lights" in m for m in msgs)
+    ref = bake_stage(bs.room_with_sets(tmp_path, name="ref.usda"), str(tmp_path / "r.usda"), quality="draft")
+    p, n = _points(100)
+    got = open_bake(str(tmp_path / "b.usda")).sample(p, n).irradiance       # every set on
+    want = open_bake(str(tmp_path / "r.usda")).sample(p, n).irradiance
+    assert abs(got.sum() / want.sum() - 1) < 0.02          # L0 counted once, not twice
+    del ref
+
+
+def test_set_and_door_bad_input(tmp_path, capsys, monkeypatch):
+    from pxr import Usd
+
+    import uberbake.bake.pipeline as P
+    from uberbake.usd_io import authoring
+
+    path = bs.room_with_sets(tmp_path)
+    monkeypatch.setattr(P, "MAX_DYNAMIC_SETS", 2)
+    assert main(["bake", path, "-o", str(tmp_path / "b.usda"), "--quality", "draft"]) == 1
+    assert "limit of 2" in capsys.readouterr().err
+    monkeypatch.undo()
+    st = Usd.Stage.Open(path)
+    authoring.define_door(st, "/World/Door", ["/World/Block"], (50, 50, 50), (51, 52, 50.2))
+    st.Save()
+    assert main(["bake", path, "-o", str(tmp_path / "b.usda"), "--quality", "draft"]) == 1
+    err = capsys.readouterr().err
+    assert "/World/Door" in err and "touch no geometry" in err
+    assert not (tmp_path / "b.usda").exists()
+
+
+def test_sample_rejects_negative_weights_and_missing_pages(dyn, tmp_path, capsys):
+    import shutil
+
+    d, out, _ = dyn
+    pts = tmp_path / "p.npy"
+    np.save(pts, np.c_[_points(3)])
+    assert main(["sample", out, "--points", str(pts), "--weights", "S0=-1"]) == 1
+    assert ">= 0" in capsys.readouterr().err
+    copy = tmp_path / "copy"
+    shutil.copytree(d, copy)
+    for f in (copy / "lightmaps").iterdir():
+        f.unlink()
+    assert main(["sample", str(copy / "bake.usda"), "--points", str(pts)]) == 1
+    err = capsys.readouterr().err
+    assert "lightmap page" in err and "Traceback" not in err

@@ -35,8 +35,8 @@ def parse_weights(text: str) -> dict:
             vals = [float(v) for v in w.split(":")]
         except ValueError:
             raise UberBakeError(f"bad weight {item!r}: {w!r} is not a number or r:g:b")
-        if len(vals) not in (1, 3) or not np.all(np.isfinite(vals)):
-            raise UberBakeError(f"bad weight {item!r}: expected one value or three (r:g:b), finite")
+        if len(vals) not in (1, 3) or not np.all(np.isfinite(vals)) or min(vals) < 0:
+            raise UberBakeError(f"bad weight {item!r}: expected one value or three (r:g:b), finite and >= 0")
         out[name.strip()] = np.array(vals * 3 if len(vals) == 1 else vals, np.float64)
     return out
 

@@ -288,11 +288,13 @@ class RegionalTransport:
         return out
 
 
-def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> SetContribution:
+def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int, lights=None) -> SetContribution:
     """Bake dynamic light set ``scene.light_sets[set_index]`` over the base context ``ctx``.
 
     ctx : pipeline.BaseContext (tracer, texels, transport, shadow tracers, receiver meshes).
     seed_key : distinguishes this set's random stream (stable when other sets change).
+    lights : the set's lights to bake (default all its members; the pipeline passes
+        them without lights an earlier dynamic set already owns).
     """
     from uberbake.bake.direct import direct_light
     from uberbake.encode import match_irradiance
@@ -301,7 +303,7 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int) -> Se
     ls = scene.light_sets[set_index]
     tex = ctx.texels
     n = tex.n
-    ids = [i for i in ls.lights if scene.lights[i].kind != "dome"]
+    ids = [i for i in (ls.lights if lights is None else lights) if scene.lights[i].kind != "dome"]
     baked = [i for i in ids if scene.lights[i].direct == "baked"]
     runtime = [i for i in ids if scene.lights[i].direct != "baked"]
     rng = np.random.default_rng(np.random.SeedSequence(settings.seed, spawn_key=(7, seed_key)))

@@ -162,15 +162,38 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     # dynamic set off); dome lights reach receivers through escaping gather rays.
     warnings = []
     dynamic_sets = [j for j, ls in enumerate(scene.light_sets) if ls.dynamic]
-    in_dynamic = set()
+    if len(dynamic_sets) + len(scene.doors) > MAX_DYNAMIC_SETS:
+        raise BakeInputError(f"{len(dynamic_sets)} dynamic light sets and {len(scene.doors)} doors exceed the "
+                             f"run-time format's limit of {MAX_DYNAMIC_SETS}; make some sets static "
+                             "(uberbake:dynamic = false) or merge them", file=scene.stage_path)
+    # A light belongs to at most one dynamic set: the first in stage order wins
+    # (otherwise switching both sets on would count it twice).
+    in_dynamic = {}
+    set_lights = {}
     for j in dynamic_sets:
-        for i in scene.light_sets[j].lights:
+        ls = scene.light_sets[j]
+        mine = []
+        for i in ls.lights:
             if scene.lights[i].kind == "dome":
                 warnings.append(Diagnostic("warning", scene.lights[i].path,
                                            "dome lights cannot be switched as part of a dynamic light set "
-                                           f"({scene.light_sets[j].path}); baked into the base"))
+                                           f"({ls.path}); baked into the base"))
+            elif i in in_dynamic:
+                warnings.append(Diagnostic("warning", scene.lights[i].path,
+                                           f"light is in two dynamic light sets; it stays in "
+                                           f"{scene.light_sets[in_dynamic[i]].path} (the first) and is "
+                                           f"left out of {ls.path}"))
             else:
-                in_dynamic.add(i)
+                in_dynamic[i] = j
+                mine.append(i)
+        if not ls.lights:
+            warnings.append(Diagnostic("warning", ls.path, "light set has no lights; stored empty"))
+        set_lights[j] = tuple(mine)
+    for k, door in enumerate(scene.doors):
+        if not _box_touches_geometry(scene, door.opening_min, door.opening_max):
+            raise BakeInputError("the door's opening bounds touch no geometry: no light can flow through "
+                                 "them (check uberbake:openingMin/Max, given in the door's local space)",
+                                 file=scene.stage_path, prim=door.path)
     base_ids = [i for i in range(len(scene.lights)) if i not in in_dynamic]
     domes = [i for i in base_ids if scene.lights[i].kind == "dome"]
     baked = [i for i in base_ids if scene.lights[i].kind != "dome" and scene.lights[i].direct == "baked"]
@@ -252,8 +275,10 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     t_sets0 = time.perf_counter()
     for k, j in enumerate(dynamic_sets):
         progress("light sets", k, len(dynamic_sets))
-        c = bake_light_set(scene, j, ctx, settings, seed_key=j)
+        c = bake_light_set(scene, j, ctx, settings, seed_key=j, lights=set_lights[j])
         finite_or_raise(f"light set {c.path}", c.sh)
+        if c.n_receivers == 0 and scene.light_sets[j].lights:
+            warnings.append(Diagnostic("warning", c.path, "light set lights no receiver; stored empty"))
         contributions.append(c)
         rays += c.rays
     if dynamic_sets:
@@ -299,6 +324,18 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
                 rays_traced=int(tracer.rays_traced + rays), bounces_done=int(res.bounces_done),
                 per_bounce_energy=[float(e) for e in res.per_bounce_energy], stats=stats,
                 warnings=tuple(warnings), context=ctx, probes=probes)
+
+
+MAX_DYNAMIC_SETS = 4096   # dynamic light sets + doors per bake (docs/lightsets.md)
+
+
+def _box_touches_geometry(scene, lo, hi) -> bool:
+    """Does the (slightly grown) world box [lo, hi] overlap any triangle's bounding box?"""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    pad = 1e-3 * max(float(np.max(hi - lo)), 1e-9) + 1e-6 * scene.diagonal
+    tmin = scene.tri_vertices.min(axis=1)
+    tmax = scene.tri_vertices.max(axis=1)
+    return bool(np.any(np.all(tmax >= lo - pad, axis=1) & np.all(tmin <= hi + pad, axis=1)))
 
 
 def _shadow_tracers(scene, tracer, light_ids):

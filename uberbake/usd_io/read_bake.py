@@ -90,7 +90,13 @@ def load_bake(bake_path: str) -> BakeData:
     if not res:
         raise StageOpenError("bake layer has no /UberBakeResult prim", file=bake_path)
     page_paths = [p.resolvedPath or os.path.join(folder, p.path) for p in res.GetAttribute(S.NS + "pages").Get()]
-    pages = [read_exr(p)[0] for p in page_paths]
+    pages = []
+    for p in page_paths:
+        try:
+            pages.append(read_exr(p)[0])
+        except (OSError, ValueError) as e:
+            raise StageOpenError(f"cannot read lightmap page {p}: {e}", file=bake_path,
+                                 prim="/UberBakeResult") from None
     encoding = str(res.GetAttribute(S.NS + "encoding").Get())
 
     assets = None
