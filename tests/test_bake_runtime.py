@@ -27,16 +27,6 @@ from uberbake.errors import RuntimeContextError, StageOpenError, UberBakeError
 EPS32 = 2.0 ** -23
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    from uberbake.runtime import create_context
-
-    try:
-        c = create_context()
-    except RuntimeContextError as exc:
-        pytest.skip(f"no OpenGL 4.3 context: {exc}")
-    yield c
-    c.release()
 
 
 @pytest.fixture(scope="module")

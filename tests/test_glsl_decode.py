@@ -28,17 +28,6 @@ from uberbake.encode import sh as sh_mod
 RTOL = 16 * 2.0 ** -23
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    from uberbake.errors import RuntimeContextError
-    from uberbake.runtime import glsl
-
-    try:
-        c = glsl.create_context()
-    except RuntimeContextError as e:
-        pytest.skip(f"no OpenGL 4.3 context: {e}")
-    yield c
-    c.release()
 
 
 def run_harness(ctx, define: str, records: np.ndarray) -> np.ndarray:

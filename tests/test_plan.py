@@ -1,7 +1,6 @@
 """The baker models only what a scene requires: passes, data and sizes follow the stage and settings."""
 from __future__ import annotations
 
-import glob
 import os
 
 import numpy as np
@@ -9,7 +8,6 @@ import numpy as np
 from conftest import STAGES
 from uberbake.bake.pipeline import bake_scene, bake_stage
 from uberbake.describe import describe_scene
-from uberbake.images import read_exr
 from uberbake.settings import BakeSettings, resolve_settings
 from uberbake.usd_io.read import read_stage
 

@@ -28,17 +28,6 @@ CAM = dict(eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_
 PAGE = 8
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    from uberbake.errors import RuntimeContextError
-    from uberbake.runtime import glsl
-
-    try:
-        c = glsl.create_context()
-    except RuntimeContextError as e:
-        pytest.skip(f"no OpenGL 4.3 context: {e}")
-    yield c
-    c.release()
 
 
 def quad_uv_px(points, tris, size=2.0, page=PAGE):

@@ -30,17 +30,6 @@ from uberbake.probes import query as Q
 RTOL = 2e-5
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    from uberbake.errors import RuntimeContextError
-    from uberbake.runtime import glsl
-
-    try:
-        c = glsl.create_context()
-    except RuntimeContextError as e:
-        pytest.skip(f"no OpenGL 4.3 context: {e}")
-    yield c
-    c.release()
 
 
 def run(ctx, define, buffers, records):

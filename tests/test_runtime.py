@@ -70,14 +70,6 @@ def test_plan_pages_hold_whole_tiles():
 
 # --- GPU ----------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def ctx():
-    try:
-        c = create_context()
-    except RuntimeContextError as exc:
-        pytest.skip(f"no OpenGL 4.3 context: {exc}")
-    yield c
-    c.release()
 
 
 def random_level(rng, n, n_sets, n_ch, p=0.15, empty_sets=()):

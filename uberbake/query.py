@@ -104,23 +104,14 @@ class Bake:
         weights = weights or {}
         check_weight_names(sets.contributions, weights, self.data.bake_path)
         from uberbake.bake.lightsets import combine
-        from uberbake.bake.texels import dilate
+        from uberbake.bake.texels import scatter_pages
         from uberbake.encode import encode_texels
 
         sh = combine(sets.base_sh, sets.contributions, weights)
         names, values = encode_texels(self.data.encoding, sh, sets.normal.astype(np.float64))
-        out = []
-        for p, stack in enumerate(self.page_stack):
-            h, w = stack.shape[:2]
-            sel = (sets.page == p) & sets.valid
-            img = np.zeros((h, w, values.shape[1]), np.float32)
-            filled = np.zeros((h, w), bool)
-            img[sets.y[sel], sets.x[sel]] = values[sel]
-            filled[sets.y[sel], sets.x[sel]] = True
-            img = dilate(img, filled, iterations=4)
-            order = [list(names).index(n) for n in self.channel_names]
-            out.append(img[:, :, order])
-        return out
+        pages = scatter_pages(names, values, sets.page, sets.x, sets.y, sets.valid,
+                              [st.shape[:2] for st in self.page_stack], channel_order=self.channel_names)
+        return [np.stack([pg[n] for n in self.channel_names], axis=-1) for pg in pages]
 
     def sample(self, points, normals, weights=None, *, base_only: bool = False) -> SampleResult:
         """Irradiance (n,3) at points (n,3) for normals (n,3), plus which storage answered.

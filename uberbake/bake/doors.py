@@ -441,7 +441,6 @@ def _shoot_photons(scene, ds, base, faces, n_photons, rng, light_ids, n_light_sa
     Returns (pos (m,3), normal (m,3), flux (m,) luminance, rays, flow) where flow is
     the luminance flux through the opening (W-equivalent, both directions).
     """
-    from uberbake.bake.direct import direct_light
 
     s, ex, ey, nn, area = faces
     A = float(area.sum())

@@ -296,7 +296,6 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int, light
     lights : the set's lights to bake (default all its members; the pipeline passes
         them without lights an earlier dynamic set already owns).
     """
-    from uberbake.bake.direct import direct_light
     from uberbake.encode import match_irradiance
 
     t0 = time.perf_counter()

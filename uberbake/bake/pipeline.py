@@ -116,7 +116,7 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     incident-radiance SH, pages (LightmapPages), rays_traced, bounces_done,
     per_bounce_energy, stats.
     """
-    from uberbake.bake.direct import direct_light, sky_radiance
+    from uberbake.bake.direct import sky_radiance
     from uberbake.bake.texels import rasterize_texels
     from uberbake.bake.transport import build_transport, project_sh, solve_bounces
     from uberbake.bake.unwrap import build_atlas, estimate_texels
@@ -360,7 +360,7 @@ def encode_pages(texels, atlas, E, sh, settings: BakeSettings, *, matched: bool 
 
     ``matched``: ``sh`` is already DC-matched to E (``encode.match_irradiance``).
     """
-    from uberbake.bake.texels import dilate
+    from uberbake.bake.texels import scatter_pages
     from uberbake.encode import encode_texels, match_irradiance
 
     normals = texels.normal.astype(np.float64)
@@ -368,13 +368,6 @@ def encode_pages(texels, atlas, E, sh, settings: BakeSettings, *, matched: bool 
         sh = match_irradiance(sh, normals, E)
     names, values = encode_texels(settings.encoding, sh, normals)
     values = finite_or_raise("encoded lightmap", values)
-    pages = []
-    for p, (w, h) in enumerate(atlas.page_sizes):
-        sel = (texels.page == p) & texels.valid
-        img = np.zeros((int(h), int(w), values.shape[1]), np.float32)
-        filled = np.zeros((int(h), int(w)), bool)
-        img[texels.y[sel], texels.x[sel]] = values[sel]
-        filled[texels.y[sel], texels.x[sel]] = True
-        img = dilate(img, filled, iterations=max(2, settings.padding + 1))
-        pages.append({n: np.ascontiguousarray(img[:, :, c]) for c, n in enumerate(names)})
+    sizes = [(int(h), int(w)) for w, h in atlas.page_sizes]
+    pages = scatter_pages(names, values, texels.page, texels.x, texels.y, texels.valid, sizes)
     return LightmapPages(channels=pages, encoding=settings.encoding)

@@ -55,7 +55,8 @@ from uberbake.bake.transport import RNG_BLOCK, TexelLookup
 from uberbake.encode.sh import sh_basis
 from uberbake.probes.query import evaluate_probes
 
-__all__ = ["ProbeBake", "GlobalInfo", "bake_probes", "ProbeRadiance", "needs_probes", "DEFAULT_OMEGA_MIN"]
+__all__ = ["ProbeBake", "GlobalInfo", "bake_probes", "ProbeRadiance", "needs_probes", "DEFAULT_OMEGA_MIN",
+           "check_probe_volumes"]
 
 #: Texel-prop pairs whose bounding-sphere solid angle is below this (sr) get no correction rays.
 DEFAULT_OMEGA_MIN = 1e-3
@@ -117,6 +118,49 @@ class ProbeBake:
 def needs_probes(scene) -> bool:
     """True when the scene asks for any probe: a probe volume or a ``localGrid`` mesh."""
     return bool(scene.probe_volumes) or any(m.receive == "localGrid" for m in scene.meshes)
+
+
+def check_probe_volumes(scene, *, max_probes: int | None = None) -> dict:
+    """Validate the probe volumes before anything is built; cheap (no rays, no per-probe arrays).
+
+    Raises BakeInputError naming the volume prim for: zero or negative size (global
+    and untargeted local volumes), a local lattice over ``MAX_LATTICE_SITES``, a
+    volume whose probe estimate exceeds ``max_probes`` (default
+    `uberbake.probes.global_grid.MAX_PROBES`), or all volumes together over it.
+    Returns dict path -> estimated probes.
+    """
+    from uberbake.errors import BakeInputError
+    from uberbake.probes.global_grid import MAX_PROBES, budget_message, check_volume_size, estimate_global_probes
+    from uberbake.probes.local_grid import MAX_LATTICE_SITES, estimate_local_probes, local_grid_jobs
+
+    budget = MAX_PROBES if max_probes is None else int(max_probes)
+    est = {}
+    vols = {v.path: v for v in scene.probe_volumes}
+    for job in local_grid_jobs(scene, scene.probe_volumes):
+        n, sites = estimate_local_probes(job)
+        vol = vols.get(job["path"])
+        if sites > MAX_LATTICE_SITES:
+            raise BakeInputError(f"the local probe grid would span {sites:,} lattice sites (limit "
+                                 f"{MAX_LATTICE_SITES:,}); " + budget_message(n, budget, vol).split(": ", 1)[1],
+                                 prim=job["path"])
+        if n > budget:
+            raise BakeInputError(budget_message(n, budget, vol), prim=job["path"])
+        est[job["path"]] = n
+    for v in scene.probe_volumes:
+        if v.kind != "global":
+            continue
+        check_volume_size(v)
+        n = estimate_global_probes(scene, v)
+        if n > budget:
+            raise BakeInputError(budget_message(n, budget, v), prim=v.path)
+        est[v.path] = n
+    total = sum(est.values())
+    if total > budget:
+        big = max(est, key=est.get)
+        raise BakeInputError(f"the probe volumes together would create about {total:,} probes, over the budget "
+                             f"of {budget:,} (largest: {big}, about {est[big]:,}): raise their spacing or "
+                             f"shrink their bounds", prim=big)
+    return est
 
 
 # -- per-triangle tables and the radiance of a gather hit ------------------------------------------
@@ -375,7 +419,8 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
                 lights_runtime=(), store_sky: bool = True, transport=None, texel_direct_E=None,
                 shadow_tracers=None, n_rays: int | None = None, corr_rays: int | None = None,
                 couple_iterations: int = 2, couple_tolerance: float = 1e-3,
-                omega_min: float = DEFAULT_OMEGA_MIN, progress=None) -> ProbeBake:
+                omega_min: float = DEFAULT_OMEGA_MIN, max_probes: int | None = None,
+                progress=None) -> ProbeBake:
     """Build and light the probe grids the scene asks for.
 
     Parameters
@@ -400,6 +445,8 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
     corr_rays : texel correction rays per (texel, prop) pair (default gather_samples / 2, >= 16).
     couple_iterations, couple_tolerance : outer rounds of the coupling and its stop test.
     omega_min : solid angle (sr) below which a texel-prop pair is skipped.
+    max_probes : probe budget (default `uberbake.probes.global_grid.MAX_PROBES`); bad volumes
+        raise BakeInputError before anything is built (`check_probe_volumes`).
     progress : ``progress(stage, done, total)`` with stage "probes".
 
     Returns
@@ -408,9 +455,8 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
     n_tets, rays_gather, rays_direct, rays_correction, correction_pairs, rounds,
     inner_iterations, correction_change, t_build, t_light, t_correction.
     """
-    from uberbake.bake.direct import direct_light
     from uberbake.bake.transport import solve_bounces
-    from uberbake.probes.global_grid import build_global_grid
+    from uberbake.probes.global_grid import MAX_PROBES, build_global_grid
     from uberbake.probes.local_grid import build_local_grids, fit_gradients
 
     progress = progress or _noop
@@ -419,6 +465,7 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
                  inner_iterations=0, correction_change=0.0, t_build=0.0, t_light=0.0, t_correction=0.0)
     if not needs_probes(scene):
         return ProbeBake(stats=stats)
+    check_probe_volumes(scene, max_probes=max_probes)
     t0 = time.perf_counter()
     progress("probes", 0, 3)
     build_rng, light_rng = rng.spawn(2)
@@ -430,9 +477,7 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
     gvols = [v for v in scene.probe_volumes if v.kind == "global"]
     global_grids, global_info = [], []
     for v in gvols:
-        gg = build_global_grid(scene, v, tracer, rng=build_rng)
-        if gg.n_probes == 0:
-            continue
+        gg = build_global_grid(scene, v, tracer, rng=build_rng, max_probes=max_probes or MAX_PROBES)
         global_grids.append(gg)
         global_info.append(GlobalInfo(v.path, np.asarray(v.bounds_min, np.float64).copy(),
                                       np.asarray(v.bounds_max, np.float64).copy()))

@@ -413,3 +413,34 @@ def dilate(image: np.ndarray, filled: np.ndarray, iterations: int) -> np.ndarray
         img[new] = (acc[new] / cnt[new, None]).astype(img.dtype)
         f |= new
     return img
+
+
+#: Dilation passes of every lightmap page (bake, queries and the runtime alike), so
+#: bilinear filtering at chart borders reads the same padding everywhere.
+DILATE_ITERATIONS = 4
+
+
+def scatter_pages(names, values: np.ndarray, page: np.ndarray, x: np.ndarray, y: np.ndarray,
+                  valid: np.ndarray, page_shapes, channel_order=None,
+                  iterations: int = DILATE_ITERATIONS) -> list:
+    """Encoded texels -> dilated lightmap pages.
+
+    names : the C channel names of ``values`` (n, C); page, x, y : (n,) int texel page and
+    pixel (column x, row y); valid : (n,) bool texels to write (the rest is filled by
+    dilation); page_shapes : list of (H, W); channel_order : names to return (default
+    ``names``). Returns a list of dict channel -> (H, W) float32, one per page.
+    """
+    names = list(names)
+    order = list(channel_order) if channel_order is not None else names
+    idx = [names.index(n) for n in order]
+    values = np.asarray(values, np.float32)
+    out = []
+    for p, (h, w) in enumerate(page_shapes):
+        sel = (page == p) & valid
+        img = np.zeros((int(h), int(w), values.shape[1]), np.float32)
+        filled = np.zeros((int(h), int(w)), bool)
+        img[y[sel], x[sel]] = values[sel]
+        filled[y[sel], x[sel]] = True
+        img = dilate(img, filled, iterations=iterations)
+        out.append({name: np.ascontiguousarray(img[:, :, i], np.float32) for name, i in zip(order, idx)})
+    return out

@@ -44,7 +44,14 @@ from ..sampling import stratified_2d, uniform_sphere
 from .tetra import TetLocator, tet_neighbors
 
 __all__ = ["GlobalGrid", "build_global_grid", "compute_face_visibility", "sample_lattice", "sample_surface",
-           "push_out_of_geometry", "gather_probes", "octree_probe_points"]
+           "push_out_of_geometry", "gather_probes", "octree_probe_points", "estimate_global_probes",
+           "check_volume_size", "MAX_PROBES"]
+
+#: Probe budget: a bake whose up-front estimate exceeds this many probes (all volumes) is refused.
+MAX_PROBES = 2_000_000
+#: Near-surface octree corners per (area / finest size^2); calibrated on generated levels
+#: (docs/probe-volumes.md, Benchmark): the estimate lands within about 1.5x of the built count.
+_SHELL_FACTOR = 5.5
 
 #: Rays per probe of the inside test, and the back-face fraction above which a probe is inside.
 INSIDE_RAYS = 32
@@ -366,8 +373,57 @@ def compute_face_visibility(tracer, positions: np.ndarray, tets: np.ndarray, sam
     return out
 
 
+def check_volume_size(volume, lo=None, hi=None) -> None:
+    """Raise BakeInputError naming ``volume.path`` when its world box has zero (or negative) size."""
+    from ..errors import BakeInputError
+    lo = np.asarray(volume.bounds_min if lo is None else lo, np.float64)
+    hi = np.asarray(volume.bounds_max if hi is None else hi, np.float64)
+    ext = hi - lo
+    if not (np.all(np.isfinite(ext)) and np.all(ext > 0)):
+        axes = "".join("xyz"[i] for i in range(3) if not (np.isfinite(ext[i]) and ext[i] > 0))
+        raise BakeInputError(
+            f"probe volume has zero or negative size along {axes} (world bounds "
+            f"{np.round(lo, 6).tolist()} .. {np.round(hi, 6).tolist()}); author uberbake:boundsMin < "
+            f"uberbake:boundsMax on every axis (and no zero scale)", prim=volume.path)
+
+
+def _area_in_box(tri_vertices, lo, hi) -> float:
+    tv = np.asarray(tri_vertices, np.float64).reshape(-1, 3, 3)
+    if tv.shape[0] == 0:
+        return 0.0
+    tmin, tmax = tv.min(1), tv.max(1)
+    near = np.all((tmax >= lo) & (tmin <= hi), axis=1)
+    t = tv[near]
+    return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
+
+
+def estimate_global_probes(scene, volume) -> int:
+    """Up-front estimate (int) of the probes `build_global_grid` places in a global volume.
+
+    The octree's finest cells form a shell around the surfaces inside the box:
+    about ``_SHELL_FACTOR * area / fine^2`` corners, plus the coarse lattice,
+    capped by the full lattice at the finest size. Costs one pass over the
+    triangles; nothing is allocated per probe.
+    """
+    lo = np.asarray(volume.bounds_min, np.float64)
+    hi = np.asarray(volume.bounds_max, np.float64)
+    ext = np.maximum(hi - lo, 1e-12)
+    hmin = max(float(volume.min_spacing), 1e-12)
+    hmax = max(float(volume.max_spacing), hmin)
+    levels = max(0, int(math.floor(math.log2(hmax / hmin) + 1e-9)))
+    n0 = np.maximum(np.ceil(ext / hmax - 1e-9), 1)
+    fine = ext / n0 / 2 ** levels
+    full = float(np.prod(n0 * 2 ** levels + 1))
+    coarse = float(np.prod(n0 + 1))
+    area = _area_in_box(scene.tri_vertices, lo, hi)
+    shell = _SHELL_FACTOR * area / float(fine.max()) ** 2
+    est = min(full, coarse + shell)
+    return int(min(est, 2.0**62))
+
+
 def build_global_grid(scene, volume, tracer, *, rng: np.random.Generator, method: str = "delaunay",
                       visibility_level: int = 3, visibility: bool = True,
+                      max_probes: int | None = MAX_PROBES,
                       progress: Callable[[float], None] | None = None) -> GlobalGrid:
     """Place, clean, tetrahedralise the probes of a global ProbeVolume and trace their visibility.
 
@@ -381,11 +437,24 @@ def build_global_grid(scene, volume, tracer, *, rng: np.random.Generator, method
         conforming background mesh, edge length min_spacing, clipped to the volume).
     visibility_level : sample lattice level (K = C(level+3, 3); 3 gives 20 samples).
     visibility : trace the masks (False stores all ones).
+    max_probes : refuse (BakeInputError) when `estimate_global_probes` exceeds it; None: no limit.
     progress : optional callback with a fraction in [0, 1].
+
+    Raises
+    ------
+    uberbake.errors.BakeInputError naming ``volume.path``: zero or negative size, an
+    estimate over ``max_probes``, no free space (fewer than 4 probes outside solid
+    geometry), or a failed tetrahedralisation (degenerate free space, tetwild error).
     """
+    from ..errors import BakeInputError
+    check_volume_size(volume)
     lo = np.asarray(volume.bounds_min, np.float64)
     hi = np.asarray(volume.bounds_max, np.float64)
     hmin, hmax = float(volume.min_spacing), float(volume.max_spacing)
+    if max_probes is not None:
+        est = estimate_global_probes(scene, volume)
+        if est > max_probes:
+            raise BakeInputError(budget_message(est, max_probes, volume), prim=volume.path)
     sample_bary = sample_lattice(visibility_level)
     if method == "delaunay":
         surf = _surface_samples_for(scene.tri_vertices, 0.5 * hmin, lo - hmax, hi + hmax, rng)
@@ -395,18 +464,35 @@ def build_global_grid(scene, volume, tracer, *, rng: np.random.Generator, method
         pos, keep, moved = push_out_of_geometry(tracer, pos, rng, margin=0.25 * fine)
         keep = _drop_crowded(pos, keep, moved, 0.3 * fine)
         keep &= np.all((pos >= lo - 1e-9 * fine) & (pos <= hi + 1e-9 * fine), axis=1)
+        placed = pos.shape[0]
         pos, spacing = pos[keep], spacing[keep]
-        if pos.shape[0] >= 4:
-            from scipy.spatial import Delaunay
-            tets = Delaunay(pos).simplices.astype(np.int32)
-        else:
-            tets = np.zeros((0, 4), np.int32)
+        if pos.shape[0] < 4:
+            raise BakeInputError(
+                f"probe volume contains no free space: {pos.shape[0]} of {placed} probes lie outside "
+                f"solid geometry (a tetrahedral grid needs at least 4); move its bounds into open space",
+                prim=volume.path)
+        import scipy.spatial
+        try:
+            tets = scipy.spatial.Delaunay(pos).simplices.astype(np.int32)
+        except (scipy.spatial.QhullError, ValueError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise BakeInputError(
+                f"tetrahedralisation of {pos.shape[0]} probes failed ({first}); the free space is too "
+                f"thin or flat for a tetrahedral grid: enlarge the volume or lower uberbake:minSpacing",
+                prim=volume.path) from None
+        if tets.shape[0] == 0:
+            raise BakeInputError(f"tetrahedralisation of {pos.shape[0]} probes produced no tetrahedra "
+                                 f"(degenerate free space): enlarge the volume or lower uberbake:minSpacing",
+                                 prim=volume.path)
     elif method == "tetwild":
         import pytetwild
         tv = np.asarray(scene.tri_vertices, np.float64).reshape(-1, 3)
         faces = np.arange(tv.shape[0], dtype=np.int32).reshape(-1, 3)
-        verts, tt = pytetwild.tetrahedralize(tv, faces, edge_length_abs=hmin, disable_filtering=True,
-                                             quiet=True)
+        try:
+            verts, tt = pytetwild.tetrahedralize(tv, faces, edge_length_abs=hmin, disable_filtering=True,
+                                                 quiet=True)
+        except Exception as e:                     # pytetwild raises plain RuntimeErrors
+            raise BakeInputError(f"tetrahedralisation (tetwild) failed: {e}", prim=volume.path) from None
         tol = 1e-6 * float(np.linalg.norm(hi - lo))
         inb = np.all((verts >= lo - tol) & (verts <= hi + tol), axis=1)
         _, keep_v, _ = push_out_of_geometry(tracer, verts, rng, margin=0.0)
@@ -417,6 +503,10 @@ def build_global_grid(scene, volume, tracer, *, rng: np.random.Generator, method
         remap[used] = np.arange(used.size)
         pos, tets = verts[used], remap[tt].astype(np.int32)
         spacing = np.full(pos.shape[0], np.nan)
+        if tets.shape[0] == 0:
+            raise BakeInputError("tetrahedralisation (tetwild) left no tetrahedron in free space inside the "
+                                 "volume: move its bounds into open space or lower uberbake:minSpacing",
+                                 prim=volume.path)
     else:
         raise ValueError(f"method must be 'delaunay' or 'tetwild', got {method!r}")
     neighbors = tet_neighbors(tets)
@@ -426,6 +516,18 @@ def build_global_grid(scene, volume, tracer, *, rng: np.random.Generator, method
         vis = np.full((tets.shape[0], 4), np.uint64((1 << sample_bary.shape[0]) - 1), np.uint64)
     return GlobalGrid(positions=pos, tets=tets, neighbors=neighbors, face_visibility=vis,
                       sample_bary=sample_bary, spacing=spacing)
+
+
+def budget_message(estimate: int, budget: int, volume=None) -> str:
+    """The refusal text for a probe estimate over the budget (global or local volume)."""
+    if volume is not None and getattr(volume, "kind", "global") == "global":
+        how = (f"raise uberbake:minSpacing (now {float(volume.min_spacing):g}; the count falls like "
+               f"1/minSpacing^2) or shrink the volume's bounds")
+    elif volume is not None:
+        how = f"raise uberbake:spacing (now {float(volume.spacing):g}) or lower uberbake:resolution"
+    else:
+        how = "raise the volumes' spacing or shrink their bounds"
+    return f"the probe volume would create about {estimate:,} probes, over the budget of {budget:,}: {how}"
 
 
 # -- probe gather -------------------------------------------------------------------------------

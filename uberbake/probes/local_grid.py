@@ -39,7 +39,13 @@ import numpy as np
 from ..encode.sh import irradiance_at
 from .global_grid import push_out_of_geometry, sample_surface
 
-__all__ = ["LocalGrid", "build_local_grids", "build_local_grid", "fit_gradients", "DEFAULT_CELLS"]
+__all__ = ["LocalGrid", "build_local_grids", "build_local_grid", "fit_gradients", "DEFAULT_CELLS",
+           "local_grid_jobs", "estimate_local_probes", "MAX_LATTICE_SITES"]
+
+#: Dense lattice sites (the ``index`` array, int32) one local grid may span before it is refused.
+MAX_LATTICE_SITES = 64_000_000
+#: Kept sites per (area / spacing^2): cells within one cell of a surface (a 3-cell shell).
+_LLG_SHELL_FACTOR = 4.0
 
 #: Cells along the longest axis of a grid made for a ``localGrid`` mesh no volume covers.
 DEFAULT_CELLS = 8
@@ -197,6 +203,34 @@ def _tri_bounds(tv):
     return tv.min(axis=(0, 1)), tv.max(axis=(0, 1))
 
 
+def _lattice(lo, hi, spacing, resolution):
+    """(ext (3,), dims (3,) int64, step (3,) float64) of the lattice `build_local_grid` makes."""
+    ext = np.maximum(np.asarray(hi, np.float64) - np.asarray(lo, np.float64), 0.0)
+    if spacing is None:
+        spacing = max(float(ext.max()), 1e-9) / DEFAULT_CELLS
+    spacing = max(float(spacing), 1e-12)
+    res = np.asarray(resolution, np.int64)
+    n = np.minimum(np.ceil(ext / spacing - 1e-9), 2.0**40).astype(np.int64) + 1
+    dims = np.where(res >= 2, res, np.maximum(n, 2))
+    step = np.where(res >= 2, ext / np.maximum(dims - 1, 1), spacing)
+    step = np.where(step > 0, step, spacing)
+    return ext, dims, step
+
+
+def estimate_local_probes(job: dict) -> tuple[int, int]:
+    """(estimated probes, dense lattice sites) of one `local_grid_jobs` entry, before building.
+
+    Probes: about ``_LLG_SHELL_FACTOR * area / spacing^2`` (the kept shell), capped by the lattice.
+    """
+    _, dims, step = _lattice(job["lo"], job["hi"], job["spacing"], job["resolution"])
+    sites = float(np.prod(dims.astype(np.float64)))
+    tv = np.asarray(job["tri"], np.float64).reshape(-1, 3, 3)
+    area = float(0.5 * np.linalg.norm(np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]), axis=1).sum()) \
+        if tv.shape[0] else 0.0
+    est = min(sites, _LLG_SHELL_FACTOR * area / float(step.min()) ** 2 + 8.0)
+    return int(min(est, 2.0**62)), int(min(sites, 2.0**62))
+
+
 def build_local_grid(tracer, tri_vertices: np.ndarray, lo, hi, *, rng: np.random.Generator,
                      spacing: float | None = None, resolution=(0, 0, 0), path: str = "",
                      meshes: tuple = (), dilate: int = 1) -> LocalGrid:
@@ -208,14 +242,7 @@ def build_local_grid(tracer, tri_vertices: np.ndarray, lo, hi, *, rng: np.random
     dilate : keep cells within this many cells of a surface sample.
     """
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    ext = np.maximum(hi - lo, 0.0)
-    if spacing is None:
-        spacing = max(float(ext.max()), 1e-9) / DEFAULT_CELLS
-    spacing = max(float(spacing), 1e-12)
-    res = np.asarray(resolution, np.int64)
-    dims = np.where(res >= 2, res, np.maximum(np.ceil(ext / spacing - 1e-9).astype(np.int64) + 1, 2))
-    step = np.where(res >= 2, ext / np.maximum(dims - 1, 1), spacing)
-    step = np.where(step > 0, step, spacing)
+    ext, dims, step = _lattice(lo, hi, spacing, resolution)
     # centre the lattice on the box when derived from spacing (it may overhang by < 1 cell)
     origin = lo - 0.5 * ((dims - 1) * step - ext)
     tv = np.asarray(tri_vertices, np.float64).reshape(-1, 3, 3)
@@ -241,8 +268,13 @@ def build_local_grid(tracer, tri_vertices: np.ndarray, lo, hi, *, rng: np.random
     sites = np.argwhere(site).astype(np.int64)
     pos = origin + sites * step
     if sites.shape[0]:
+        placed = sites.shape[0]
         pos, keep, _ = push_out_of_geometry(tracer, pos, rng, margin=0.1 * float(step.min()))
         sites, pos = sites[keep], pos[keep]
+        if sites.shape[0] == 0:
+            from ..errors import BakeInputError
+            raise BakeInputError(f"probe volume contains no free space: all {placed} probes placed lie inside "
+                                 "solid geometry; move its bounds into open space", prim=path or None)
     index = np.full(tuple(dims), -1, np.int32)
     index[sites[:, 0], sites[:, 1], sites[:, 2]] = np.arange(sites.shape[0], dtype=np.int32)
     return LocalGrid(path=path, origin=origin, spacing=step.astype(np.float64), dims=dims.astype(np.int64),
@@ -272,6 +304,21 @@ def build_local_grids(scene, volumes, tracer, *, rng: np.random.Generator | None
     list of LocalGrid, volumes first (in order), then meshes (mesh, instance order).
     """
     rng = np.random.default_rng(0) if rng is None else rng
+    jobs = local_grid_jobs(scene, volumes, default_spacing=default_spacing)
+    grids = []
+    for k, j in enumerate(jobs):
+        grids.append(build_local_grid(tracer, j["tri"], j["lo"], j["hi"], rng=rng, spacing=j["spacing"],
+                                      resolution=j["resolution"], path=j["path"], meshes=j["meshes"]))
+        if progress is not None:
+            progress((k + 1) / len(jobs))
+    return grids
+
+
+def local_grid_jobs(scene, volumes, *, default_spacing: float | None = None) -> list[dict]:
+    """The grids `build_local_grids` will build, as dicts (tri (t, 3, 3), lo, hi, spacing,
+    resolution, path, meshes), without building them. An untargeted 'local' volume of
+    zero size raises BakeInputError naming it."""
+    from .global_grid import check_volume_size
     tv = np.asarray(scene.tri_vertices, np.float64).reshape(-1, 3, 3)
     tri_mesh = np.asarray(scene.tri_mesh)
     tri_inst = np.asarray(scene.tri_instance)
@@ -290,6 +337,7 @@ def build_local_grids(scene, volumes, tracer, *, rng: np.random.Generator | None
             if not any(res):
                 lo, hi = lo - v.spacing, hi + v.spacing
         else:
+            check_volume_size(v)
             tmin, tmax = tv.min(1), tv.max(1)
             sel = np.all((tmax >= lo) & (tmin <= hi), axis=1)
         jobs.append(dict(tri=tv[sel], lo=lo, hi=hi, spacing=v.spacing, resolution=res, path=v.path,
@@ -310,10 +358,4 @@ def build_local_grids(scene, volumes, tracer, *, rng: np.random.Generator | None
             suffix = f"[{ii}]" if len(mesh.instances) > 1 else ""
             jobs.append(dict(tri=tv[sel], lo=tlo - sp, hi=thi + sp, spacing=sp, resolution=(0, 0, 0),
                              path=mesh.path + suffix, meshes=(mi,)))
-    grids = []
-    for k, j in enumerate(jobs):
-        grids.append(build_local_grid(tracer, j["tri"], j["lo"], j["hi"], rng=rng, spacing=j["spacing"],
-                                      resolution=j["resolution"], path=j["path"], meshes=j["meshes"]))
-        if progress is not None:
-            progress((k + 1) / len(jobs))
-    return grids
+    return jobs

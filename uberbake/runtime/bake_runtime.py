@@ -19,43 +19,7 @@ from uberbake.errors import BakeInputError, UberBakeError
 
 __all__ = ["BakeRuntime", "scatter_pages", "DILATE_ITERATIONS"]
 
-#: Dilation passes of the recombined pages (as ``query.Bake.pages_for``).
-DILATE_ITERATIONS = 4
-
-
-def scatter_pages(names, values: np.ndarray, page: np.ndarray, x: np.ndarray, y: np.ndarray,
-                  valid: np.ndarray, page_shapes, channel_order=None) -> list:
-    """Encoded texels -> lightmap pages, dilated (the layout step of ``query.Bake.pages_for``).
-
-    Parameters
-    ----------
-    names : sequence of str, the C channel names of ``values``
-    values : (n, C) float32 encoded texels
-    page, x, y : (n,) int texel page and pixel (column x, row y)
-    valid : (n,) bool texels to write (others are filled by dilation)
-    page_shapes : list of (H, W)
-    channel_order : sequence of str, optional; default ``names``
-
-    Returns
-    -------
-    list of dict channel -> (H, W) float32, one per page.
-    """
-    from uberbake.bake.texels import dilate
-
-    names = list(names)
-    order = list(channel_order) if channel_order is not None else names
-    idx = [names.index(n) for n in order]
-    values = np.asarray(values, np.float32)
-    out = []
-    for p, (h, w) in enumerate(page_shapes):
-        sel = (page == p) & valid
-        img = np.zeros((h, w, values.shape[1]), np.float32)
-        filled = np.zeros((h, w), bool)
-        img[y[sel], x[sel]] = values[sel]
-        filled[y[sel], x[sel]] = True
-        img = dilate(img, filled, iterations=DILATE_ITERATIONS)
-        out.append({name: np.ascontiguousarray(img[:, :, i], np.float32) for name, i in zip(order, idx)})
-    return out
+from uberbake.bake.texels import DILATE_ITERATIONS, scatter_pages  # noqa: E402,F401  (re-exported)
 
 
 class BakeRuntime:
