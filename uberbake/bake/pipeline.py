@@ -132,6 +132,12 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
         raise BakeInputError("the stage has no lights and no emissive surfaces: nothing to bake",
                              file=scene.stage_path)
 
+    # refuse bad probe volumes (zero size, over the probe budget) before any ray is traced
+    from uberbake.bake.probes_bake import check_probe_volumes, needs_probes as _needs
+
+    if _needs(scene):
+        check_probe_volumes(scene)
+
     est = estimate_texels(scene, settings)
     need = estimate_memory(est, settings)
     if need > settings.memory_budget_bytes:

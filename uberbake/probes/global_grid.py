@@ -388,13 +388,18 @@ def check_volume_size(volume, lo=None, hi=None) -> None:
 
 
 def _area_in_box(tri_vertices, lo, hi) -> float:
+    """Triangle area inside [lo, hi], each triangle weighted by its bbox's overlap fraction."""
     tv = np.asarray(tri_vertices, np.float64).reshape(-1, 3, 3)
     if tv.shape[0] == 0:
         return 0.0
     tmin, tmax = tv.min(1), tv.max(1)
     near = np.all((tmax >= lo) & (tmin <= hi), axis=1)
-    t = tv[near]
-    return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
+    t, tmin, tmax = tv[near], tmin[near], tmax[near]
+    w = tmax - tmin
+    ov = np.minimum(tmax, hi) - np.maximum(tmin, lo)
+    frac = np.where(w > 1e-12, np.clip(ov / np.maximum(w, 1e-12), 0.0, 1.0), 1.0).prod(1)
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    return float((area * frac).sum())
 
 
 def estimate_global_probes(scene, volume) -> int:
@@ -415,7 +420,8 @@ def estimate_global_probes(scene, volume) -> int:
     fine = ext / n0 / 2 ** levels
     full = float(np.prod(n0 * 2 ** levels + 1))
     coarse = float(np.prod(n0 + 1))
-    area = _area_in_box(scene.tri_vertices, lo, hi)
+    reach = 2.0 * float(fine.max())          # surfaces just outside still refine the cells next to them
+    area = _area_in_box(scene.tri_vertices, lo - reach, hi + reach)
     shell = _SHELL_FACTOR * area / float(fine.max()) ** 2
     est = min(full, coarse + shell)
     return int(min(est, 2.0**62))
