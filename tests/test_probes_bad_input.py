@@ -109,7 +109,7 @@ def test_estimate_tracks_built_count():
     from uberbake.probes.global_grid import build_global_grid, estimate_global_probes
     from uberbake.raytrace import RayTracer
     from uberbake.scene import ProbeVolume
-    from tests.scene_builders import box, make_mesh, scene_from_meshes
+    from scene_builders import box, make_mesh, scene_from_meshes
 
     pts, tris = box((-1, -1, -1), (1, 1, 1))
     scene = scene_from_meshes([make_mesh("/Room", pts, np.asarray(tris)[:, ::-1])])   # inward
