@@ -213,6 +213,7 @@ class RegionalTransport:
         self.t = transport
         self.N = int(transport.n_rays)
         self.BT = transport.B.T.tocsr()          # (n_texels + 1, n_rays_total)
+        self._mark = None
         self.nbytes = int(self.BT.data.nbytes + self.BT.indices.nbytes + self.BT.indptr.nbytes)
 
     def rows_seeing(self, texels: np.ndarray) -> np.ndarray:
@@ -225,7 +226,14 @@ class RegionalTransport:
             return np.zeros(0, np.int64)
         idx = np.concatenate([BT.indices[a:b] for a, b in zip(starts, ends)]) if texels.size < 64 else \
             BT[texels].indices
-        return np.unique(idx // self.N).astype(np.int64)
+        # a mark per receiver instead of np.unique: no sort of every touching ray
+        if self._mark is None:
+            self._mark = np.zeros(self.t.n_receivers, bool)
+        mark = self._mark
+        mark[idx // self.N] = True
+        rows = np.flatnonzero(mark)
+        mark[rows] = False
+        return rows.astype(np.int64)
 
     # above this fraction of all receivers the plain full product is cheaper
     FULL_FRACTION = 0.25
@@ -255,23 +263,30 @@ class RegionalTransport:
         rho_pi = np.asarray(albedo, np.float64) / np.pi
         total = np.array(E0, np.float64, copy=True)
         probe = total.copy() if probe_bounces == 0 else None
-        bounce = total
-        so_far = float(total.sum())
+        # the bounce lives on ``supp`` only: each bounce's support is within the rows the
+        # previous one reached, so no step scans the whole level
+        supp = np.flatnonzero(np.any(total > 0, axis=1))
+        vals = total[supp]
+        so_far = float(vals.sum())
         done = 0
+        L = np.zeros_like(total)
         for k in range(int(max_bounces)):
-            L = rho_pi * bounce
-            supp = np.flatnonzero(np.any(L > 0, axis=1))
+            L[supp] = rho_pi[supp] * vals
             rows = self.rows_seeing(supp)
-            new = np.zeros_like(total)
+            L_prev = supp
             if rows.size:
-                new[rows] = self.gather(rows, L, 0)[:, 0]
+                new_vals = self.gather(rows, L, 0)[:, 0]
+            else:
+                new_vals = np.zeros((0, 3))
+            L[L_prev] = 0.0
             done += 1
-            total += new
-            bounce = new
+            total[rows] += new_vals
+            keep = np.any(new_vals > 0, axis=1)
+            supp, vals = rows[keep], new_vals[keep]
             if k + 1 == probe_bounces:
                 probe = total.copy()
-            e = float(new.sum())
-            if so_far <= 0 or e <= tolerance * so_far:
+            e = float(new_vals.sum())
+            if so_far <= 0 or e <= tolerance * so_far or supp.size == 0:
                 break
             so_far += e
         if probe is None:
