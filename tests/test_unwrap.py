@@ -225,3 +225,20 @@ def test_reversed_corners_of_mirrored_instances_get_matching_uvs():
     a, b = unwrap.build_atlas(scene, s), unwrap.build_atlas(flipped, s)
     np.testing.assert_array_equal(b.tri_uv_px[~mirrored], a.tri_uv_px[~mirrored])
     np.testing.assert_array_equal(b.tri_uv_px[mirrored], a.tri_uv_px[mirrored][:, [0, 2, 1]])
+
+
+def test_xatlas_worker_recovers_when_killed():
+    """Unwraps run in a worker process (xatlas can deadlock); a dead worker is replaced."""
+    import os
+    import signal
+
+    import uberbake.bake.unwrap as U
+
+    p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    t = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+    first = U._xatlas_unwrap(p, t, 10.0, 2)
+    for pr in list(U._WORKER._processes.values()):
+        os.kill(pr.pid, signal.SIGKILL)
+        pr.join()
+    again = U._xatlas_unwrap(p, t, 10.0, 2)
+    assert np.array_equal(first[0], again[0]) and first[1:] == again[1:]

@@ -70,7 +70,60 @@ class ChartLayout:
 
 
 # -- xatlas -----------------------------------------------------------------------------
+# xatlas's internal task scheduler deadlocks now and then (seen here: a bake stuck
+# forever in a futex inside Atlas.generate, intermittently, on inputs that unwrap
+# fine on the next try). Unwraps therefore run in a separate worker process with
+# a time limit: a hung worker is killed and the unwrap retried in a fresh one.
+XATLAS_TIMEOUT_S = 120.0
+XATLAS_TRIES = 3
+_WORKER = None
+
+
+def _worker():
+    global _WORKER
+    if _WORKER is None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        _WORKER = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+    return _WORKER
+
+
+def _kill_worker():
+    global _WORKER
+    if _WORKER is not None:
+        procs = list(getattr(_WORKER, "_processes", {}).values())
+        _WORKER.shutdown(wait=False, cancel_futures=True)
+        for pr in procs:
+            try:
+                pr.kill()
+            except Exception:  # already gone
+                pass
+        _WORKER = None
+
+
 def _xatlas_unwrap(points: np.ndarray, triangles: np.ndarray, texels_per_unit: float,
+                   padding: int) -> tuple[np.ndarray, int, int]:
+    """Run xatlas on one mesh (the only xatlas call; tests monkeypatch it to count calls).
+
+    points : (v, 3) float32; triangles : (t, 3) uint32; texels_per_unit in object units.
+    Returns (uv (t, 3, 2) float32 normalised xatlas UVs, x right / y down, width, height).
+    Raises RuntimeError when xatlas produces nothing usable or does not finish.
+    """
+    from concurrent.futures import TimeoutError as FutureTimeout
+    from concurrent.futures.process import BrokenProcessPool
+
+    limit = XATLAS_TIMEOUT_S + 1e-3 * len(triangles)
+    for _ in range(XATLAS_TRIES):
+        fut = _worker().submit(_xatlas_unwrap_impl, points, triangles, texels_per_unit, padding)
+        try:
+            return fut.result(timeout=limit)
+        except (FutureTimeout, BrokenProcessPool):
+            _kill_worker()
+    raise RuntimeError(f"xatlas did not finish within {limit:.0f} s, {XATLAS_TRIES} tries")
+
+
+def _xatlas_unwrap_impl(points: np.ndarray, triangles: np.ndarray, texels_per_unit: float,
                    padding: int) -> tuple[np.ndarray, int, int]:
     """Run xatlas on one mesh (the only xatlas call; tests monkeypatch it to count calls).
 
