@@ -115,11 +115,14 @@ def _xatlas_unwrap(points: np.ndarray, triangles: np.ndarray, texels_per_unit: f
 
     limit = XATLAS_TIMEOUT_S + 1e-3 * len(triangles)
     for _ in range(XATLAS_TRIES):
-        fut = _worker().submit(_xatlas_unwrap_impl, points, triangles, texels_per_unit, padding)
         try:
+            fut = _worker().submit(_xatlas_unwrap_impl, points, triangles, texels_per_unit, padding)
             return fut.result(timeout=limit)
-        except (FutureTimeout, BrokenProcessPool):
+        except (FutureTimeout, BrokenProcessPool, RuntimeError) as e:
             _kill_worker()
+            if isinstance(e, RuntimeError) and not isinstance(e, BrokenProcessPool) and \
+                    "shutdown" not in str(e):
+                raise              # xatlas's own verdict on the mesh: no retry
     raise RuntimeError(f"xatlas did not finish within {limit:.0f} s, {XATLAS_TRIES} tries")
 
 
