@@ -86,7 +86,18 @@ def _worker():
         from concurrent.futures import ProcessPoolExecutor
 
         _WORKER = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        import atexit
+
+        atexit.register(_shutdown_worker)
     return _WORKER
+
+
+def _shutdown_worker():
+    """At exit: stop the worker cleanly (no noise from a half-torn-down interpreter)."""
+    global _WORKER
+    if _WORKER is not None:
+        _WORKER.shutdown(wait=True, cancel_futures=True)
+        _WORKER = None
 
 
 def _kill_worker():
