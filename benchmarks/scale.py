@@ -249,6 +249,8 @@ def main(argv=None) -> int:
     ap.add_argument("--estate-tpm", type=float, default=9.8)
     ap.add_argument("--estate-samples", type=int, default=16)
     ap.add_argument("--estate-sets", type=int, default=132)
+    ap.add_argument("--estate-llg", type=float, default=0.5,
+                    help="local-grid spacing (m) around the ESTATE props (levelgen --local-grids); 0 = none")
     ap.add_argument("--timeout", type=float, default=2400.0, help="ESTATE bake timeout (s)")
     ap.add_argument("--skip-estate", action="store_true")
     ap.add_argument("--only", default=None, help="comma list of parts: texels,sets,estate")
@@ -303,7 +305,8 @@ def main(argv=None) -> int:
     if "estate" in parts:
         p = level("estate", a.estate_rooms, light_sets=a.estate_sets,
                   lights_per_room=max(2, math.ceil(a.estate_sets / math.prod(
-                      int(v) for v in a.estate_rooms.split("x")))))
+                      int(v) for v in a.estate_rooms.split("x")))),
+                  local_grid_spacing=a.estate_llg or None)
         res["estate"] = child(p, "estate", a.quality, tpm=a.estate_tpm, samples=a.estate_samples,
                               timeout=a.timeout, logdir=tmp)
         from uberbake.probes.global_grid import estimate_global_probes
@@ -320,7 +323,8 @@ def main(argv=None) -> int:
     if res["sets"]:
         print(f"## Set sweep\n\n{set_table(res['sets'])}\n")
     if res["estate"]:
-        print(f"## ESTATE-size (levelgen -r {a.estate_rooms} -s {a.estate_sets} -d 0, {a.quality}, "
+        llg = f" --local-grids {a.estate_llg:g}" if a.estate_llg else ""
+        print(f"## ESTATE-size (levelgen -r {a.estate_rooms} -s {a.estate_sets} -d 0{llg}, {a.quality}, "
               f"{a.estate_tpm:g} texels/m, {a.estate_samples} gather samples)\n\n{estate_rows(res['estate'])}\n")
     return 0
 

@@ -30,7 +30,11 @@ def test_plain_stage_runs_only_the_lightmap_pass(tmp_path):
 def test_level_runs_every_pass_it_asks_for(tmp_path):
     scene = read_stage(str(STAGES / "level" / "level.usda"))
     assert all(_runs(scene, resolve_settings(scene.settings, "draft")).values())
+    plan = {p["pass"]: p for p in describe_scene(scene, resolve_settings(scene.settings, "draft"))["plan"]["passes"]}
     rep = bake_stage(str(STAGES / "level" / "level.usda"), str(tmp_path / "b.usda"), quality="draft")
+    # the plan's probe counts are the estimators' (docs/probes.md), close to what is built
+    for kind, key in (("local grids", "llg_probes"), ("global grid", "glg_probes")):
+        assert 0.6 < rep.stats[key] / plan[kind]["receivers"] < 1.6, (kind, rep.stats[key], plan[kind])
     kinds = [c.kind for c in rep.contributions]
     assert kinds.count("lightSet") == sum(s.dynamic for s in scene.light_sets)
     assert kinds.count("door") == len(scene.doors)

@@ -370,3 +370,38 @@ def test_generate_level_paper_scale(tmp_path):
     assert summary["estimated_texels"] > 2_600_000
     assert summary["light_sets"] == 200 and summary["doors"] == 2 * 40 * 39
     assert summary["write_seconds"] < 20
+
+
+def test_levelgen_local_grids_and_glg_spacing(tmp_path):
+    """--local-grids: props receive localGrid, one targeted local volume per room; the
+    built local grids hold about the estimated probe count; GLG spacings are authored."""
+    from uberbake.probes.local_grid import build_local_grids, estimate_local_probes, local_grid_jobs
+    from uberbake.raytrace import RayTracer
+    from uberbake.usd_io.read import read_stage
+
+    out = tmp_path / "lg.usdc"
+    summary = levelgen.generate_level(out, rooms=(2, 1), props_per_room=2, lights_per_room=1,
+                                      local_grid_spacing=0.5, glg_min_spacing=0.75,
+                                      glg_max_spacing=3.0)
+    plain = levelgen.summarize(levelgen.layout_level((2, 1), props_per_room=2, lights_per_room=1))
+    assert summary["local_grids"] == 2 and plain["local_grids"] == 0
+    assert summary["lightmap_area"] < plain["lightmap_area"]      # props left the lightmap
+    scene = read_stage(str(out))
+    props = [m for m in scene.meshes if m.receive == "localGrid"]
+    assert len(props) == 1 and props[0].instances.shape[0] == 4   # one prototype, 4 instances
+    assert all(m.receive == "lightmap" for m in scene.meshes if m is not props[0])
+    local = [v for v in scene.probe_volumes if v.kind == "local"]
+    glob = [v for v in scene.probe_volumes if v.kind == "global"]
+    assert len(local) == 2 and len(glob) == 1
+    assert (glob[0].min_spacing, glob[0].max_spacing) == (0.75, 3.0)
+    assert all(v.spacing == 0.5 for v in local)
+    tracer = RayTracer(scene.tri_vertices)
+    grids = build_local_grids(scene, scene.probe_volumes, tracer, rng=np.random.default_rng(0))
+    n = sum(len(g.positions) for g in grids)
+    est = sum(estimate_local_probes(j)[0] for j in local_grid_jobs(scene, scene.probe_volumes))
+    assert len(grids) == 2 and n > 0
+    assert 0.5 * est < n < 2.0 * est, (n, est)
+    with pytest.raises(ValueError, match="local_grid_spacing"):
+        levelgen.layout_level((1, 1), local_grid_spacing=0.0)
+    with pytest.raises(ValueError, match="glg_min_spacing"):
+        levelgen.layout_level((1, 1), glg_min_spacing=2.0, glg_max_spacing=1.0)

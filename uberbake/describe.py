@@ -98,6 +98,20 @@ def describe_scene(scene: BakeScene, settings: BakeSettings | None = None) -> di
 _RAYS_PER_SECOND = 1.5e6
 
 
+def _probe_estimates(scene: BakeScene, vols: dict, local_meshes: list) -> tuple[int, int]:
+    """(LLG, GLG) probe counts the bake will build, from the probe estimators (no rays)."""
+    from uberbake.probes.global_grid import estimate_global_probes
+    from uberbake.probes.local_grid import estimate_local_probes, local_grid_jobs
+
+    n_llg = n_glg = 0
+    if vols["local"] or local_meshes:
+        n_llg = sum(estimate_local_probes(j)[0] for j in local_grid_jobs(scene, scene.probe_volumes))
+    for v in scene.probe_volumes:
+        if v.kind == "global":
+            n_glg += estimate_global_probes(scene, v)
+    return int(n_llg), int(n_glg)
+
+
 def bake_plan(scene: BakeScene, settings: BakeSettings, texels: float) -> dict:
     """What a bake of ``scene`` will compute and why: passes, receivers, rays, time and memory.
 
@@ -115,6 +129,7 @@ def bake_plan(scene: BakeScene, settings: BakeSettings, texels: float) -> dict:
             "global": [v.path for v in scene.probe_volumes if v.kind == "global"]}
     gather = n_tex * settings.gather_samples
     shadow = n_tex * settings.light_samples * len(base_lights)
+    n_llg, n_glg = _probe_estimates(scene, vols, local_meshes)
     passes = [
         {"pass": "lightmap", "runs": n_tex > 0, "receivers": n_tex, "rays": int(gather + shadow),
          "reason": f"{sum(m.receive == 'lightmap' for m in scene.meshes)} lightmapped meshes"},
@@ -122,13 +137,15 @@ def bake_plan(scene: BakeScene, settings: BakeSettings, texels: float) -> dict:
          "reason": (f"{len(dyn)} dynamic UberLightSet prims" if dyn else "no dynamic light set")},
         {"pass": "doors", "runs": bool(scene.doors), "doors": len(scene.doors),
          "reason": (f"{len(scene.doors)} UberDoor prims" if scene.doors else "no door")},
-        {"pass": "local grids", "runs": bool(vols["local"] or local_meshes),
+        {"pass": "local grids", "runs": bool(vols["local"] or local_meshes), "receivers": n_llg,
+         "rays": int(n_llg * (settings.gather_samples + settings.light_samples * len(base_lights))),
          "reason": (f"{len(vols['local'])} local volumes, {len(local_meshes)} localGrid meshes"
                     if vols["local"] or local_meshes else "no local probe volume or localGrid mesh")},
-        {"pass": "global grid", "runs": bool(vols["global"]),
+        {"pass": "global grid", "runs": bool(vols["global"]), "receivers": n_glg,
+         "rays": int(n_glg * (settings.gather_samples + settings.light_samples * len(base_lights))),
          "reason": (f"{len(vols['global'])} global volumes" if vols["global"] else "no global probe volume")},
     ]
-    rays = gather + shadow
+    rays = gather + shadow + passes[3]["rays"] + passes[4]["rays"]
     # each dynamic set or door costs about its share of shadow rays plus a bounce pass
     rays += (len(dyn) + len(scene.doors)) * 0.25 * gather
     return {
@@ -181,7 +198,8 @@ def format_describe(d: dict) -> str:
                    f"{plan['light_samples']} light samples, <= {plan['max_bounces']} bounces, "
                    f"{plan['encoding']}, SH order {plan['sh_order']})")
         for p in plan["passes"]:
-            out.append(f"  {'runs' if p['runs'] else 'skips':<5} {p['pass']:<12} {p['reason']}")
+            n = f" ({p['receivers']:,} receivers)" if p["runs"] and p.get("receivers") else ""
+            out.append(f"  {'runs' if p['runs'] else 'skips':<5} {p['pass']:<12} {p['reason']}{n}")
         row("estimated rays", f"{plan['estimated_rays']:,}")
         row("estimated time", f"{plan['estimated_seconds']:.0f} s (at {_RAYS_PER_SECOND / 1e6:.1f} Mrays/s)")
         row("estimated peak memory", f"{plan['estimated_peak_bytes'] / 2**30:.2f} GiB")

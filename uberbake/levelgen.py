@@ -93,6 +93,9 @@ class LevelLayout:
     light_intensity: float = 100.0
     texel_density_scale: float = 1.0
     seed: int = 0
+    local_grid_spacing: float | None = None
+    glg_min_spacing: float = 0.5
+    glg_max_spacing: float = 4.0
     extra: dict = field(default_factory=dict)
 
     @property
@@ -201,7 +204,8 @@ def layout_level(rooms=(4, 4), *, props_per_room: int = 4, lights_per_room: int 
                  light_sets: int | None = None, doors=None, archways: bool = False,
                  seed: int = 0, texel_density_scale: float = 1.0, room_size: float = 6.0,
                  height: float = 3.0, wall_thickness: float = 0.2, door_width: float = 1.0,
-                 door_height: float = 2.1) -> LevelLayout:
+                 door_height: float = 2.1, local_grid_spacing: float | None = None,
+                 glg_min_spacing: float = 0.5, glg_max_spacing: float = 4.0) -> LevelLayout:
     """Compute a level layout (no USD). See :func:`generate_level` for the arguments."""
     nx, nz = _parse_rooms(rooms)
     s, h, t = float(room_size), float(height), float(wall_thickness)
@@ -211,6 +215,11 @@ def layout_level(rooms=(4, 4), *, props_per_room: int = 4, lights_per_room: int 
         raise ValueError("props_per_room and lights_per_room must be >= 0")
     if not (texel_density_scale > 0 and math.isfinite(texel_density_scale)):
         raise ValueError(f"texel_density_scale must be > 0, got {texel_density_scale}")
+    if local_grid_spacing is not None and not (math.isfinite(local_grid_spacing) and local_grid_spacing > 0):
+        raise ValueError(f"local_grid_spacing must be > 0, got {local_grid_spacing}")
+    if not (math.isfinite(glg_min_spacing) and glg_min_spacing > 0
+            and math.isfinite(glg_max_spacing) and glg_max_spacing >= glg_min_spacing):
+        raise ValueError(f"need 0 < glg_min_spacing <= glg_max_spacing, got {glg_min_spacing}, {glg_max_spacing}")
     rng = np.random.default_rng(seed)
     pitch = s + t
     ix, iz = np.meshgrid(np.arange(nx), np.arange(nz), indexing="ij")
@@ -333,7 +342,9 @@ def layout_level(rooms=(4, 4), *, props_per_room: int = 4, lights_per_room: int 
         leaf_min=leaf_min, leaf_max=leaf_max, prop_room=prop_room, prop_position=prop_pos,
         prop_rotate_y=prop_rot, light_room=light_room, light_position=light_pos,
         light_color=light_color, light_set=light_set, n_light_sets=n_sets,
-        texel_density_scale=float(texel_density_scale), seed=int(seed))
+        texel_density_scale=float(texel_density_scale), seed=int(seed),
+        local_grid_spacing=None if local_grid_spacing is None else float(local_grid_spacing),
+        glg_min_spacing=float(glg_min_spacing), glg_max_spacing=float(glg_max_spacing))
 
 
 def summarize(layout: LevelLayout) -> dict:
@@ -344,10 +355,13 @@ def summarize(layout: LevelLayout) -> dict:
     wall_quads = sum(int(w[1].size) for w in layout.walls)
     prop_tris = 24
     triangles = 2 * (n_rooms + wall_quads) + 12 * n_doors + prop_tris * n_props
+    prop_area = n_props * (box_area(*PROP_BOX) + box_area(*PROP_LID))
+    local = layout.local_grid_spacing is not None
     area = (n_rooms * layout.room_size ** 2 + sum(_quad_areas(w[0]) for w in layout.walls)
             + n_doors * box_area(layout.leaf_min, layout.leaf_max)
-            + n_props * (box_area(*PROP_BOX) + box_area(*PROP_LID)))
+            + (0.0 if local else prop_area))
     tds = layout.texel_density_scale
+    grids = int(np.count_nonzero(np.bincount(layout.prop_room, minlength=n_rooms))) if local else 0
     return {
         "rooms": n_rooms,
         "meshes": 2 * n_rooms + n_doors + n_props,   # mesh placements (instances expanded)
@@ -361,13 +375,15 @@ def summarize(layout: LevelLayout) -> dict:
         "archways": int((layout.connection_kind == "arch").sum()),
         "lightmap_area": round(float(area), 4),
         "estimated_texels": int(round(area * (_DEFAULT_TEXELS_PER_METRE * tds) ** 2)),
+        "local_grids": grids,
     }
 
 
 def generate_level(path, *, rooms=(4, 4), props_per_room: int = 4, lights_per_room: int = 2,
                    light_sets: int | None = None, doors=None, archways: bool = False,
                    seed: int = 0, texel_density_scale: float = 1.0,
-                   prop_asset: str | None = None) -> dict:
+                   prop_asset: str | None = None, local_grid_spacing: float | None = None,
+                   glg_min_spacing: float = 0.5, glg_max_spacing: float = 4.0) -> dict:
     """Write a synthetic level to ``path`` (.usda or .usdc) and return its summary.
 
     rooms : (nx, nz), an int (square) or "NXxNZ".
@@ -383,16 +399,25 @@ def generate_level(path, *, rooms=(4, 4), props_per_room: int = 4, lights_per_ro
     texel_density_scale : authored as uberbake:texelDensityScale on every mesh (when != 1).
     prop_asset : file name of the prop asset written beside ``path``
         (default ``<stem>_prop<ext>``).
+    local_grid_spacing : None (default) = props are lightmapped. A spacing (m) = the
+        prop asset's mesh gets ``uberbake:receive = localGrid`` and every room with
+        props gets a local ``UberProbeVolume`` (``Rooms/Room_i_k/LocalGrid``)
+        targeting its ``Props`` at that spacing (a sparse grid near the props only).
+    glg_min_spacing / glg_max_spacing : the global volume's ``minSpacing`` /
+        ``maxSpacing`` (m).
 
     Returns a dict: rooms, meshes (placements), mesh_prims, prop_instances,
     prototypes, triangles, lights, light_sets, doors, archways, lightmap_area (m^2 of
     lightmapped surface, instances expanded), estimated_texels (lightmap_area x
-    (8 texels/m x texel_density_scale)^2, the 'medium' preset), path,
+    (8 texels/m x texel_density_scale)^2, the 'medium' preset), local_grids
+    (local probe volumes; `uberbake inspect STAGE plan` estimates their probes), path,
     prop_asset, write_seconds.
     """
     layout = layout_level(rooms, props_per_room=props_per_room, lights_per_room=lights_per_room,
                           light_sets=light_sets, doors=doors, archways=archways, seed=seed,
-                          texel_density_scale=texel_density_scale)
+                          texel_density_scale=texel_density_scale,
+                          local_grid_spacing=local_grid_spacing, glg_min_spacing=glg_min_spacing,
+                          glg_max_spacing=glg_max_spacing)
     from uberbake.usd_io.levelgen_write import write_level
 
     info = write_level(layout, path, prop_asset=prop_asset)
@@ -421,12 +446,21 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     ap.add_argument("--texel-density-scale", type=float, default=1.0,
                     help="uberbake:texelDensityScale authored on every mesh (default 1)")
+    ap.add_argument("--local-grids", type=float, default=None, metavar="SPACING",
+                    help="props get uberbake:receive = localGrid and one local probe volume per room "
+                         "at this spacing in metres (default: props are lightmapped)")
+    ap.add_argument("--glg-min-spacing", type=float, default=0.5,
+                    help="global probe volume minSpacing in metres (default 0.5)")
+    ap.add_argument("--glg-max-spacing", type=float, default=4.0,
+                    help="global probe volume maxSpacing in metres (default 4)")
     args = ap.parse_args(argv)
     try:
         summary = generate_level(
             args.out, rooms=args.rooms, props_per_room=args.props_per_room,
             lights_per_room=args.lights_per_room, light_sets=args.light_sets, doors=args.doors,
-            archways=args.archways, seed=args.seed, texel_density_scale=args.texel_density_scale)
+            archways=args.archways, seed=args.seed, texel_density_scale=args.texel_density_scale,
+            local_grid_spacing=args.local_grids, glg_min_spacing=args.glg_min_spacing,
+            glg_max_spacing=args.glg_max_spacing)
     except ValueError as exc:
         print(f"{ap.prog}: error: {exc}", file=sys.stderr)
         return 2

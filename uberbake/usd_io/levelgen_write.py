@@ -15,6 +15,8 @@ Prim layout::
         Lights/Light_<j>        SphereLight
       Doors/Door_<k>            UberDoor, with child Mesh "Leaf"
       LightSets/Set_<k>         UberLightSet (collection:lights:includes)
+        LocalGrid               UberProbeVolume kind=local targeting Props (only with
+                                local_grid_spacing; the prop asset then receives localGrid)
       Probes/Global             UberProbeVolume kind=global over the level bounds
 """
 from __future__ import annotations
@@ -74,7 +76,7 @@ def _xform(spec, translate=None, rotate_y=None) -> None:
         _attr(spec, "xformOpOrder", _V.TokenArray, Vt.TokenArray(order), _U)
 
 
-def _mesh(layer, path, points, counts, indices, material=None, tds=1.0) -> None:
+def _mesh(layer, path, points, counts, indices, material=None, tds=1.0, receive=None) -> None:
     pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
     spec = _prim(layer, path, "Mesh")
     _attr(spec, "points", _V.Point3fArray, Vt.Vec3fArray.FromNumpy(pts))
@@ -90,9 +92,12 @@ def _mesh(layer, path, points, counts, indices, material=None, tds=1.0) -> None:
     if material is not None:
         apis.append("MaterialBindingAPI")
         _rel(spec, "material:binding", [material])
-    if tds != 1.0:
+    if tds != 1.0 or receive is not None:
         apis.append(schema.LIGHTMAP_API)
+    if tds != 1.0:
         _attr(spec, schema.LM_TEXEL_DENSITY_SCALE, _V.Float, float(tds), _U)
+    if receive is not None:
+        _attr(spec, schema.LM_RECEIVE, _V.Token, receive, _U)
     if apis:
         _api(spec, apis)
 
@@ -145,8 +150,11 @@ def _new_layer(path) -> Sdf.Layer:
     return layer
 
 
-def write_prop_asset(path, texel_density_scale: float = 1.0) -> None:
-    """The shared crate prop: /Prop (Xform, kind component) with Mesh /Prop/Geom."""
+def write_prop_asset(path, texel_density_scale: float = 1.0, receive: str | None = None) -> None:
+    """The shared crate prop: /Prop (Xform, kind component) with Mesh /Prop/Geom.
+
+    receive : None (lightmap, unauthored) or an ``uberbake:receive`` token.
+    """
     from uberbake.levelgen import PROP_BOX, PROP_LID
 
     layer = _new_layer(path)
@@ -158,7 +166,7 @@ def write_prop_asset(path, texel_density_scale: float = 1.0) -> None:
         pts = np.concatenate([_box_quads(*PROP_BOX), _box_quads(*PROP_LID)])
         n = pts.shape[0] // 4
         _mesh(layer, "/Prop/Geom", pts, np.full(n, 4), np.arange(4 * n),
-              material="/Prop/Looks/Crate", tds=texel_density_scale)
+              material="/Prop/Looks/Crate", tds=texel_density_scale, receive=receive)
     layer.Save()
 
 
@@ -174,7 +182,8 @@ def write_level(layout, path, *, prop_asset: str | None = None) -> dict:
     tds = layout.texel_density_scale
     n_props = int(layout.prop_room.size)
     if n_props:
-        write_prop_asset(os.path.join(folder, prop_name), tds)
+        write_prop_asset(os.path.join(folder, prop_name), tds,
+                         None if layout.local_grid_spacing is None else schema.RECEIVE_LOCAL_GRID)
 
     layer = _new_layer(path)
     nx, nz = layout.rooms
@@ -214,6 +223,11 @@ def write_level(layout, path, *, prop_asset: str | None = None) -> dict:
                     spec.instanceable = True
                     _xform(spec, translate=layout.prop_position[p] - origin,
                            rotate_y=layout.prop_rotate_y[p])
+                if layout.local_grid_spacing is not None:
+                    lg = _prim(layer, f"{rp}/LocalGrid", schema.PROBE_VOLUME)
+                    _attr(lg, schema.PROBE_KIND, _V.Token, schema.PROBE_LOCAL, _U)
+                    _rel(lg, schema.PROBE_TARGETS, [f"{rp}/Props"])
+                    _attr(lg, schema.PROBE_SPACING, _V.Float, float(layout.local_grid_spacing), _U)
             if len(lights_by_room[r]):
                 _prim(layer, f"{rp}/Lights", "Xform")
                 for j, li in enumerate(lights_by_room[r]):
@@ -261,8 +275,8 @@ def write_level(layout, path, *, prop_asset: str | None = None) -> dict:
         _attr(gp, schema.PROBE_BOUNDS_MIN, _V.Point3f, Gf.Vec3f(*map(float, lo)))
         _attr(gp, schema.PROBE_BOUNDS_MAX, _V.Point3f,
               Gf.Vec3f(float(hi[0]), float(layout.height), float(hi[2])))
-        _attr(gp, schema.PROBE_MIN_SPACING, _V.Float, 0.5, _U)
-        _attr(gp, schema.PROBE_MAX_SPACING, _V.Float, 4.0, _U)
+        _attr(gp, schema.PROBE_MIN_SPACING, _V.Float, float(layout.glg_min_spacing), _U)
+        _attr(gp, schema.PROBE_MAX_SPACING, _V.Float, float(layout.glg_max_spacing), _U)
         world.customData = {"uberbakeLevelgen": {
             "rooms": Vt.IntArray([int(nx), int(nz)]), "seed": int(layout.seed)}}
     layer.Save()
