@@ -1,15 +1,21 @@
 """Door bake benchmark: guided vs unguided bounce gathering, error against a reference vs time.
 
-    python benchmarks/doors.py [--scene two_rooms|test|both] [--ref 1024] [--counts 8,16,32,64,128]
+    python benchmarks/doors.py [--scene two_rooms|test|both] [--ref 2048] [--counts 16,32,64,128,256]
+                               [--seeds 3,4,5] [--no-leak] [--guide-fraction F] [--cluster-share S]
 
-For each scene the closed base is baked once (draft settings), then the door's
-direct part is fixed (same seed, so identical in every run) and the one-bounce
-component is baked with n gather rays per receiver, guided and unguided. The
-error is the relative RMS of the bounce component's luminance over the receivers
-(RMS(E - E_ref) / mean(E_ref)), against a guided bake with --ref rays (an
-unguided bake at --ref rays is reported as a cross-check: both are unbiased).
-Time is the bounce stage (gather rays, plus photon shooting for the guided bake).
-The speed-up at equal error uses err ~ c / sqrt(t): speed-up = (c_unguided / c_guided)^2.
+For each scene the closed base is baked once (draft settings). For each seed the
+door's direct part is baked alone (same seed, so identical to the direct part of
+that seed's full bakes), and the one-bounce component (full bake minus it) is
+baked with n gather rays per receiver, guided and unguided. The error is the
+relative RMS of the bounce component's luminance over the receivers
+(RMS(E - E_ref) / mean(E_ref)), RMS over the seeds, against the mean of a guided
+and an unguided bake at --ref rays (both unbiased; half their difference is
+printed as the reference's own error). Two times, best over the seeds: t_all =
+the whole door bake (direct part, photons, bounce: both modes shoot the photons,
+the unguided one for its bounce-receiver bound), t_b = the bounce stage (guided:
+photons + gather; unguided: gather only). Speed-up at equal error: for each
+unguided point, the guided time to reach that error by log-log interpolation of
+the guided curve (extrapolated with err ~ 1/sqrt(t) outside it, marked *).
 
 Also measures the leak of the "open state ignores the leaf" assumption: the door
 set baked again with the leaf swung 90 degrees about a hinge (both ways) as an
@@ -45,8 +51,23 @@ def _full(c, n):
     return E @ LUMA
 
 
-def run(name, counts, n_ref, seed=3):
-    from uberbake.bake.doors import bake_door, prepare_base, swung_leaf
+def _interp_time(t, e, target):
+    """Time at which the curve (t (n,), e (n,) decreasing) reaches error ``target``:
+    log-log interpolation; outside the measured range, err ~ c / sqrt(t) from the
+    nearest end. Returns (time, extrapolated)."""
+    lt, le = np.log(np.asarray(t, float)), np.log(np.maximum(np.asarray(e, float), 1e-300))
+    lg = np.log(max(target, 1e-300))
+    for i in range(len(lt) - 1):
+        a, b = le[i], le[i + 1]
+        if (a - lg) * (b - lg) <= 0 and a != b:
+            f = (lg - a) / (b - a)
+            return float(np.exp(lt[i] + f * (lt[i + 1] - lt[i]))), False
+    j = 0 if lg > le[0] else len(lt) - 1
+    return float(np.exp(lt[j] + 2.0 * (le[j] - lg))), True
+
+
+def run(name, counts, n_ref, seeds=(3, 4, 5), leak=True, guide_fraction=None, cluster_share=None):
+    from uberbake.bake.doors import bake_door, door_sampling_box, prepare_base
     from uberbake.settings import BakeSettings
 
     scene = _scene(name)
@@ -57,53 +78,88 @@ def run(name, counts, n_ref, seed=3):
     n = base.texels.n
     print(f"\n== {name}: {n} texels, base {time.perf_counter() - t:.2f} s", flush=True)
     kw = dict(base=base, n_direct=64)
-    d0 = bake_door(scene, 0, settings=st0, rng=np.random.default_rng(seed), **kw)
-    direct = _full(d0, n)
+    gkw = {}
+    if guide_fraction is not None:
+        gkw["guide_fraction"] = guide_fraction
+    if cluster_share is not None:
+        gkw["cluster_share"] = cluster_share
+    direct = {}
+    for sd in seeds:
+        d0 = bake_door(scene, 0, settings=st0, rng=np.random.default_rng(sd), **kw)
+        direct[sd] = _full(d0, n)
 
-    def bounce(guided, k):
-        c = bake_door(scene, 0, settings=st1, rng=np.random.default_rng(seed), guided=guided, n_gather=k, **kw)
-        tt = c.stats["t_bounce"] + (c.stats["t_photons"] if guided else 0.0)
-        return _full(c, n) - direct, tt, c
+    def bounce(guided, k, sd):
+        c = bake_door(scene, 0, settings=st1, rng=np.random.default_rng(sd), guided=guided, n_gather=k,
+                      **kw, **(gkw if guided else {}))
+        return _full(c, n) - direct[sd], c.stats
 
-    ref_g, t_ref, cref = bounce(True, n_ref)
-    ref_u, _, _ = bounce(False, n_ref)
+    sd0 = seeds[0]
+    ref_g, sref = bounce(True, n_ref, sd0)
+    ref_u, _ = bounce(False, n_ref, sd0)
     ref = 0.5 * (ref_g + ref_u)
     # sides of the opening's plane: "lit" = where most door-direct light lands, "far" = the other side
-    from uberbake.bake.doors import door_sampling_box
     lo, hi = door_sampling_box(scene, scene.doors[0])
     ax = int(np.argmin(hi - lo))
-    c0 = 0.5 * (lo[ax] + hi[ax])
-    x = base.texels.position[:, ax] - c0
-    lit_sign = np.sign((direct * np.sign(x)).sum())
+    x = base.texels.position[:, ax] - 0.5 * (lo[ax] + hi[ax])
+    lit_sign = np.sign((direct[sd0] * np.sign(x)).sum())
     keep = ref > 1e-4 * ref.max()
     groups = {"all": keep, "lit side": keep & (np.sign(x) == lit_sign), "far side": keep & (np.sign(x) == -lit_sign)}
 
     def err(v, m):
         return float(np.sqrt(np.mean((v[m] - ref[m]) ** 2)) / max(np.mean(ref[m]), 1e-300)) if m.any() else 0.0
-    print(f"direct part: {d0.stats['n_direct_receivers']} receivers, {d0.stats['rays_direct']} rays, "
-          f"{d0.stats['t_direct']:.2f} s; bounce receivers {cref.stats['n_bounce_receivers']}, "
-          f"photons landed {cref.stats['n_photons_landed']}, clusters {cref.stats['n_clusters']}")
-    print(f"reference: mean of guided and unguided at {n_ref} rays; they differ by "
-          + ", ".join(f"{g} {err(ref_g - ref_u + ref, m):.4f}" for g, m in groups.items())
-          + f" (relative RMS); bounce energy guided {ref_g[keep].sum():.4g} unguided {ref_u[keep].sum():.4g}; "
-          + ", ".join(f"{g}: {int(m.sum())} receivers, {ref[m].sum():.4g}" for g, m in groups.items()))
-    print(f"{'rays':>6} {'mode':>9} {'t (s)':>7} " + " ".join(f"{g:>10}" for g in groups))
-    c = {True: {g: [] for g in groups}, False: {g: [] for g in groups}}
+    print(f"bounce receivers {sref['n_bounce_receivers']}, photons landed {sref['n_photons_landed']}, "
+          f"clusters {sref['n_clusters']}, photon time {sref['t_photons']:.2f} s, direct part "
+          f"{sref['t_direct'] + sref['t_lights']:.2f} s")
+    print(f"reference: mean of guided and unguided at {n_ref} rays (seed {sd0}); its own error, estimated as "
+          "half their difference: " + ", ".join(f"{g} {0.5 * err(ref_g - ref_u + ref, m):.4f}" for g, m in groups.items())
+          + f"; bounce energy guided {ref_g[keep].sum():.4g} unguided {ref_u[keep].sum():.4g}; "
+          + ", ".join(f"{g}: {int(m.sum())} receivers" for g, m in groups.items()))
+    print(f"seeds {list(seeds)}; error = RMS over seeds of the relative RMS error; times are the best over seeds (shared box); "
+          "t_all = whole door bake "
+          "(direct + photons + bounce), t_b = bounce stage (guided: photons + gather; unguided: gather only)")
+    print(f"{'rays':>6} {'mode':>9} {'t_all':>7} {'t_b':>7} " + " ".join(f"{g:>10}" for g in groups))
+    curve = {m: dict(k=[], t_all=[], t_b=[], **{g: [] for g in groups}) for m in ("guided", "unguided")}
     for k in counts:
         for guided in (True, False):
-            v, tt, _ = bounce(guided, k)
-            es = {g: err(v, m) for g, m in groups.items()}
+            es = {g: [] for g in groups}
+            ta, tb = [], []
+            for sd in seeds:
+                v, s = bounce(guided, k, sd)
+                for g, m in groups.items():
+                    es[g].append(err(v, m))
+                ta.append(s["t_total"])
+                tb.append(s["t_bounce"] + (s["t_photons"] if guided else 0.0))
+            c = curve["guided" if guided else "unguided"]
+            c["k"].append(k); c["t_all"].append(float(np.min(ta))); c["t_b"].append(float(np.min(tb)))
             for g in groups:
-                c[guided][g].append(es[g] * np.sqrt(tt))
-            print(f"{k:>6} {'guided' if guided else 'unguided':>9} {tt:>7.2f} "
-                  + " ".join(f"{es[g]:>10.4f}" for g in groups), flush=True)
-    sp = {}
-    for g in groups:
-        sp[g] = (np.median(c[False][g]) / max(np.median(c[True][g]), 1e-300)) ** 2
-    print("speed-up at equal error (err ~ c/sqrt(t), median c): "
-          + ", ".join(f"{g} {v:.2f}x" for g, v in sp.items()))
+                c[g].append(float(np.sqrt(np.mean(np.square(es[g])))))
+            print(f"{k:>6} {'guided' if guided else 'unguided':>9} {c['t_all'][-1]:>7.3f} {c['t_b'][-1]:>7.3f} "
+                  + " ".join(f"{c[g][-1]:>10.4f}" for g in groups), flush=True)
 
-    # leak of the assumption: the leaf swung open, as an absorber in the open state
+    # speed-up at equal error: for each unguided point, the guided time to reach its error
+    sp = {}
+    for tk in ("t_all", "t_b"):
+        for g in groups:
+            vals = []
+            for i in range(len(counts)):
+                tg, ext = _interp_time(curve["guided"][tk], curve["guided"][g], curve["unguided"][g][i])
+                vals.append((curve["unguided"][tk][i] / tg, ext))
+            sp[(tk, g)] = vals
+    for tk, label in (("t_all", "whole door bake"), ("t_b", "bounce stage")):
+        print(f"speed-up at equal error ({label}), at the unguided error of each ray count "
+              "(* = guided curve extrapolated):")
+        for g in groups:
+            print(f"  {g:>9}: " + "  ".join(f"{k}: {v:.2f}x{'*' if e else ''}"
+                                             for k, (v, e) in zip(counts, sp[(tk, g)])))
+    if leak:
+        _leak(scene, base, st0, kw, n, seeds[0])
+    return curve, sp
+
+
+def _leak(scene, base, st0, kw, n, seed):
+    """The leak of the assumption: the leaf swung open, as an absorber in the open state."""
+    from uberbake.bake.doors import bake_door, swung_leaf
+
     st2 = dataclasses.replace(st0, max_bounces=2)
     a = bake_door(scene, 0, settings=st2, rng=np.random.default_rng(seed), n_gather=64, **kw)
     Ea = _full(a, n)
@@ -119,18 +175,23 @@ def run(name, counts, n_ref, seed=3):
             worst = float(np.max((Ea[m] - Eb[m]) / Ea[m]))
             print(f"leak, leaf swung {deg:+.0f} deg about the {hinge} edge: direct {dl:.1%}, total {tot:.1%} "
                   f"of S_door energy; worst receiver {worst:.0%}")
-    return sp
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="both", choices=("two_rooms", "test", "both"))
-    ap.add_argument("--ref", type=int, default=1024, help="reference gather rays (default 1024)")
-    ap.add_argument("--counts", default="8,16,32,64,128", help="gather ray counts (default 8,16,32,64,128)")
+    ap.add_argument("--ref", type=int, default=2048, help="reference gather rays (default 2048)")
+    ap.add_argument("--counts", default="16,32,64,128,256", help="gather ray counts (default 16,32,64,128,256)")
+    ap.add_argument("--seeds", default="3,4,5", help="seeds (default 3,4,5)")
+    ap.add_argument("--no-leak", action="store_true", help="skip the leak measurement")
+    ap.add_argument("--guide-fraction", type=float, default=None, help="override bake_door's guide_fraction")
+    ap.add_argument("--cluster-share", type=float, default=None, help="override bake_door's cluster_share")
     a = ap.parse_args(argv)
     counts = [int(x) for x in a.counts.split(",")]
+    seeds = tuple(int(x) for x in a.seeds.split(","))
     for s in (("two_rooms", "test") if a.scene == "both" else (a.scene,)):
-        run(s, counts, a.ref)
+        run(s, counts, a.ref, seeds, leak=not a.no_leak, guide_fraction=a.guide_fraction,
+            cluster_share=a.cluster_share)
     return 0
 
 

@@ -253,15 +253,63 @@ def test_guided_and_unguided_agree():
     st = dataclasses.replace(SETTINGS, max_bounces=1)
     scene = two_rooms()
     base = prepare_base(scene, st, rng=np.random.default_rng(11))
-    res = {True: [], False: []}
-    for guided in (True, False):
+    n = base.texels.n
+    res = {True: [], False: [], "cones": []}
+    full = {True: [], False: [], "cones": []}
+    for mode in (True, False, "cones"):
         for seed in range(4):
-            c = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(100 + seed), guided=guided,
+            c = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(100 + seed),
+                          guided=mode is not False, cluster_share=0.5 if mode == "cones" else 0.0,
                           n_direct=16, n_gather=32)
-            res[guided].append(c.stats["energy_bounce"])
-    g, u = np.array(res[True]), np.array(res[False])
-    se = np.sqrt(g.var(ddof=1) / g.size + u.var(ddof=1) / u.size)
-    assert abs(g.mean() - u.mean()) < 5 * se + 1e-3 * u.mean(), (g, u)
+            res[mode].append(c.stats["energy_bounce"])
+            E = np.zeros((n, 3))
+            E[c.receivers] = c.E
+            full[mode].append(E[:, 0])
+    u = np.array(res[False])
+    for mode in (True, "cones"):       # the opening lobe alone, and with the cluster cones
+        g = np.array(res[mode])
+        se = np.sqrt(g.var(ddof=1) / g.size + u.var(ddof=1) / u.size)
+        assert abs(g.mean() - u.mean()) < 5 * se + 1e-3 * u.mean(), (mode, g, u)
+    # room B (black) sees room A's door-lit walls only through the opening: there the guide
+    # aims most rays at the opening and the per-texel variance over seeds drops (measured ~10x)
+    far = base.texels.position[:, 0] > 2.11
+    vg = np.var(np.array(full[True])[:, far], axis=0, ddof=1).mean()
+    vu = np.var(np.array(full[False])[:, far], axis=0, ddof=1).mean()
+    assert vu > 0 and vg < 0.3 * vu, (vg, vu)
+    # the lit side (room A) has no photon score beyond the opening: the guide leaves it alone
+    lit = base.texels.position[:, 0] < 1.99
+    np.testing.assert_allclose(np.mean(full[True], 0)[lit].sum(), np.mean(full[False], 0)[lit].sum(), rtol=0.05)
+
+
+@pytest.mark.parametrize("p", [(1.0, 1.0, 1.0), (0.3, 0.2, 1.9), (2.08, 1.0, 1.0), (-100.0, 1.0, 1.0)])
+def test_opening_lobe_pdf_matches_its_sampler(p):
+    """The opening lobe's pdf integrates to 1 over the sphere and is > 0 on its samples,
+    with E[1/pdf] = the rectangle's solid angle (spherical and far-away area sampling)."""
+    from uberbake.bake.doors import _opening_rect, _rect_pdf, _rect_solid_angle, _sample_rect
+    from uberbake import sampling
+
+    rect = _opening_rect(DOOR_LO, DOOR_HI)
+    p = np.array([p], np.float64)
+    omega = _rect_solid_angle(p, rect)
+    assert omega[0] > 0
+    rng = np.random.default_rng(0)
+    m = 40000
+    u = sampling.stratified_2d(1, m, rng)
+    _, _, d = _sample_rect(p, u, np.ones((1, m), bool), rect, omega)
+    pdf = _rect_pdf(p, d[None], rect, omega)[0]
+    assert np.all(pdf > 0)
+    inv = 1.0 / pdf
+    if omega[0] < 1e-4:     # area sampling; compare with the small-angle solid angle
+        s, ex, ey, nn, _ = rect
+        dc = s + 0.5 * (ex + ey) - p[0]
+        want = np.linalg.norm(np.cross(ex, ey)) * abs(dc @ nn) / np.linalg.norm(dc) ** 3
+        np.testing.assert_allclose(inv.mean(), want, rtol=1e-3)
+        return
+    assert abs(inv.mean() - omega[0]) < 5 * inv.std() / np.sqrt(m) + 1e-9 * omega[0]
+    # normalisation: E_uniform-sphere[4 pi pdf] = 1
+    du, _ = sampling.uniform_sphere(rng.random((200000, 2)))
+    x = 4 * np.pi * _rect_pdf(p, du[None], rect, omega)[0]
+    assert abs(x.mean() - 1.0) < 5 * x.std() / np.sqrt(x.size), (x.mean(), x.std() / np.sqrt(x.size))
 
 
 def test_leak_blockers_only_remove_light(closed):

@@ -31,19 +31,20 @@ Components of S_door at a texel receiver:
    that only the leaf blocks, so the difference is >= 0 and carries no extra
    variance from the shared samples.
 2. **One bounce, guided.** Door-lit texels reflect ``albedo/pi * E1``; receivers
-   gather it with the OPEN tracer. Guided gathering draws part of each
-   receiver's rays toward clusters of *shadow photons*: photons leave the
-   opening's faces along directions weighted by the radiance flowing through
-   (backward rays into the opening: the same closed-leaf/open-trace rule as 1,
-   plus the base lights' open-minus-closed irradiance at the photon origins,
-   sent along the direction from the light), land on texels, and are binned
-   into clusters (voxel cell x dominant normal axis) of reflected flux. A
-   receiver's guide aims at the opening itself with the share of cluster score
-   lying on the other side of the opening's plane, at cones around its best
-   same-side clusters (score ~ flux_c cos / d^2) with ``cluster_share``, and at
-   the hemisphere otherwise; all rays are weighted by the multi-sample balance heuristic
-   1 / (N_h p_h + N_g p_g) with the defensive hemisphere mixture p_h (> 0 over
-   the hemisphere), so the estimator is unbiased whatever the guide.
+   gather it with the OPEN tracer. *Shadow photons* leave the opening's faces
+   along directions weighted by the radiance flowing through (backward rays into
+   the opening: the same closed-leaf/open-trace rule as 1, plus the base lights'
+   open-minus-closed irradiance at the photon origins, sent along the direction
+   from the light), land on texels and are binned into clusters (voxel cell x
+   dominant normal axis) of reflected flux. A receiver's share q of cluster score
+   lying on the other side of the opening's plane is light that can only come
+   through the opening: ``guide_fraction * q`` of its gather rays are aimed at the
+   opening (spherical-rectangle sampling of its mid-plane), optionally
+   ``cluster_share`` of the rest at cones around its best same-side clusters, and
+   the others use the transport's defensive hemisphere mixture. Receivers with
+   q = 0 (door light from their own side only) cost what unguided ones cost. All
+   rays are weighted by the balance heuristic 1 / (k sum_l a_l p_l) with every pdf
+   exact, so the estimator is unbiased whatever the guide.
 3. **Further bounces** (``settings.max_bounces - 1`` of them) through the base
    transport operator (closed-door gather rays: documented approximation),
    with the leaf texels' light zeroed, restricted to the door's receivers.
@@ -571,33 +572,6 @@ def _guide_weights(p, nrm, cl: _Clusters, box, top: int = 8):
     return P, np.where(far & (P > 0), omc, 0.0), w, q_box
 
 
-def _box_pdf(p, dirs, om, lo, hi):
-    """Solid-angle pdf (n, k) of ``_sample_box`` with face solid angles ``om`` (n, 6),
-    valid when every face with om > 0 is sampled spherically (om > _MIN_SPHERICAL)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / dirs
-        t1 = (lo[None, None, :] - p[:, None, :]) * inv
-        t2 = (hi[None, None, :] - p[:, None, :]) * inv
-    t1 = np.nan_to_num(t1, nan=-np.inf)
-    t2 = np.nan_to_num(t2, nan=np.inf)
-    tmin = np.minimum(t1, t2)
-    tmax = np.maximum(t1, t2)
-    t_near = tmin.max(-1)
-    t_far = tmax.min(-1)
-    inside = np.all((p >= lo) & (p <= hi), axis=1)[:, None]
-    a_in = np.argmin(tmax, axis=-1)
-    a_out = np.argmax(tmin, axis=-1)
-    a = np.where(inside, a_in, a_out)
-    comp = np.take_along_axis(dirs, a[..., None], axis=-1)[..., 0]
-    side = np.where(inside, comp > 0, comp < 0).astype(np.int64)
-    face = a * 2 + side
-    hit = np.where(inside, t_far > 0, (t_near <= t_far) & (t_far > 0))
-    tot = om.sum(1)
-    inv_tot = np.where(tot > 0, 1.0 / np.where(tot > 0, tot, 1.0), 0.0)[:, None]
-    used = np.take_along_axis(om, face, axis=1) > 0
-    return np.where(hit & used, inv_tot, 0.0)
-
-
 def _guide_pdf(dirs, P, omc, axes):
     """Solid-angle pdf (n, k) of the cluster-cone mixture at dirs (n, k, 3)."""
     n, k = dirs.shape[:2]
@@ -615,22 +589,142 @@ def _guide_pdf(dirs, P, omc, axes):
     return out
 
 
-def _sample_guide(P, omc, axes, k, rng):
-    """k directions per receiver from the cluster-cone mixture: (n, k, 3)."""
-    n, K = P.shape
-    cdf = np.cumsum(P, axis=1)
-    uc = rng.random((n, k))
-    c = np.minimum((uc[..., None] >= cdf[:, None, :]).sum(-1), K - 1)
-    u = sampling.stratified_2d(n, k, rng)
-    rows = np.arange(n)[:, None]
-    loc, _ = sampling.uniform_cone(u, 1.0 - omc[rows, c], one_minus_cos_max=omc[rows, c])
-    return _unit(sampling.to_world(loc, axes[rows, c]))
-
-
 # -- component 2: one guided bounce ------------------------------------------------------
+_PHI = 0.6180339887498949        # golden-ratio stride of the per-slot lobe choice
+
+
+def _opening_rect(lo, hi):
+    """The opening's mid-plane rectangle (across the box's thinnest axis).
+
+    Returns (s (3,) corner, ex (3,), ey (3,) edges, n (3,) unit normal, axis int).
+    """
+    ax = int(np.argmin(hi - lo))
+    a, b = (ax + 1) % 3, (ax + 2) % 3
+    s = np.asarray(lo, np.float64).copy()
+    s[ax] = 0.5 * (lo[ax] + hi[ax])
+    ex = np.zeros(3); ex[a] = hi[a] - lo[a]
+    ey = np.zeros(3); ey[b] = hi[b] - lo[b]
+    n = np.zeros(3); n[ax] = 1.0
+    return s, ex, ey, n, ax
+
+
+def _rect_solid_angle(p, rect):
+    """(n,) float64 solid angle of the rectangle ``rect`` seen from points p (n, 3)."""
+    from uberbake.bake.direct import _spherical_rect
+
+    s, ex, ey, nn, _ = rect
+    if p.shape[0] == 0:
+        return np.zeros(0)
+    _, _, om = _spherical_rect(p, s, ex, ey, np.full((p.shape[0], 1, 2), 0.5))
+    return np.where(np.isfinite(om) & (om > 0), om, 0.0)
+
+
+def _rect_pdf(p, dirs, rect, omega):
+    """Solid-angle pdf (n, k) of ``_sample_rect`` at unit dirs (n, k, 3) from p (n, 3).
+
+    omega (n,) from _rect_solid_angle: uniform in solid angle (1/omega) where
+    omega > _MIN_SPHERICAL, area sampling (t^2 / (A |cos|)) below; 0 off the rectangle.
+    """
+    s, ex, ey, nn, _ = rect
+    A = float(np.linalg.norm(np.cross(ex, ey)))
+    dn = dirs @ nn                                                        # (n, k)
+    h = (s - p) @ nn                                                      # (n,)
+    ok = np.abs(dn) > 1e-12
+    t = np.where(ok, h[:, None] / np.where(ok, dn, 1.0), -1.0)
+    rel = p - s
+    ex2, ey2 = float(ex @ ex), float(ey @ ey)
+    ua = ((rel @ ex)[:, None] + t * (dirs @ ex)) / ex2
+    ub = ((rel @ ey)[:, None] + t * (dirs @ ey)) / ey2
+    hit = ok & (t > 0) & (ua >= 0) & (ua <= 1) & (ub >= 0) & (ub <= 1)
+    sph = (omega > _MIN_SPHERICAL)[:, None]
+    inv = np.where(omega > 0, 1.0 / np.where(omega > 0, omega, 1.0), 0.0)[:, None]
+    area = t * t / (A * np.maximum(np.abs(dn), 1e-12))
+    return np.where(hit, np.where(sph, inv, area), 0.0)
+
+
+def _sample_rect(p, u, sel, rect, omega):
+    """Directions toward the rectangle for the selected slots.
+
+    p (n, 3) receivers; u (n, k, 2) uniforms; sel (n, k) bool slots to sample;
+    omega (n,) from _rect_solid_angle. Spherical-rectangle sampling where
+    omega > _MIN_SPHERICAL (its per-receiver set-up done once per receiver: the
+    selected slots are packed into an (rows, max count) block), area sampling
+    elsewhere; the pdf is ``_rect_pdf``. Returns (ri, si, dirs (m, 3) float64 unit)
+    for the m selected slots.
+    """
+    from uberbake.bake.direct import _spherical_rect
+
+    s, ex, ey, nn, _ = rect
+    ri, si = np.nonzero(sel)
+    x = s + u[ri, si, 0:1] * ex + u[ri, si, 1:2] * ey                    # area samples
+    sph_row = omega > _MIN_SPHERICAL
+    use = sph_row[ri]
+    if use.any():
+        rank = np.cumsum(sel, axis=1) - 1                                 # slot's rank among its row's picks
+        rows, row_of = np.unique(ri[use], return_inverse=True)
+        cnt = sel[rows].sum(1)
+        U = np.full((rows.size, int(cnt.max()), 2), 0.5)
+        rk = rank[ri[use], si[use]]
+        U[row_of, rk] = u[ri[use], si[use]]
+        pts, _, _ = _spherical_rect(p[rows], s, ex, ey, U)
+        x[use] = pts[row_of, rk]
+    return ri, si, _unit(x - p[ri])
+
+
+def _opening_share(p, nrm, cl: _Clusters, box):
+    """(n,) float64 share of each receiver's photon-cluster score lying on the other
+    side of the opening's plane (light that can only arrive through the opening).
+
+    Score ~ flux * max(cos_receiver + sin_cone, 0) * (0.2 + cos_cluster) / d^2, the
+    cluster's contribution up to visibility (as in ``_guide_weights``).
+    """
+    lo, hi = box
+    ax = int(np.argmin(hi - lo))
+    c0 = 0.5 * (lo[ax] + hi[ax])
+    n = p.shape[0]
+    K = cl.flux.size
+    if K == 0 or n == 0:
+        return np.zeros(n)
+    d = cl.centre[None, :, :] - p[:, None, :]
+    dist2 = np.einsum("nkj,nkj->nk", d, d)
+    dist = np.sqrt(dist2)
+    inv = 1.0 / np.where(dist > 0, dist, 1.0)
+    cos_r = np.einsum("nkj,nj->nk", d, nrm) * inv
+    cos_c = -np.einsum("nkj,kj->nk", d, cl.normal) * inv
+    far = dist > cl.radius[None, :] * 1.001
+    sin_c = np.where(far, cl.radius[None, :] * inv, 1.0)
+    score = cl.flux[None, :] * np.maximum(cos_r + sin_c, 0.0) * (0.2 + np.maximum(cos_c, 0.0)) \
+        / np.maximum(dist2, 1e-300)
+    score = np.where(far, score, 0.0)
+    other = (np.sign(p[:, ax] - c0)[:, None] * np.sign(cl.centre[:, ax] - c0)[None, :]) < 0
+    tot = score.sum(1)
+    s_box = np.where(other, score, 0.0).sum(1)
+    return np.where(tot > 0, s_box / np.where(tot > 0, tot, 1.0), 0.0)
+
+
 def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, cluster_share, rng, nc, sh_order,
             cosine_fraction, progress):
-    """Gather ``L1`` (n_texels,3) texel radiance at receivers through the open scene."""
+    """Gather ``L1`` (n_texels,3) texel radiance at receivers through the open scene.
+
+    Guided: every receiver's k rays are split between three lobes by a per-slot
+    choice that is independent of the ray (slot j takes lobe by frac(j * phi + u_r)
+    against cumulative shares, u_r uniform per receiver, so slot j is in each lobe
+    with exactly that lobe's share):
+
+    * the opening (spherical-rectangle sampling of the opening's mid-plane) with
+      share a_b = guide_fraction * q (q from ``_opening_share``);
+    * photon-cluster cones with share a_c = guide_fraction * (1 - q) * cluster_share
+      (only receivers with a_c > 0 pay for the cone pdf);
+    * the transport's defensive hemisphere mixture p_h with the rest (>= 1 - guide_fraction).
+
+    Every ray is weighted by 1 / (k (a_b p_b + a_c p_c + a_h p_h)), the balance
+    heuristic with all pdfs exact, so the estimate is unbiased for any shares.
+    Receivers with q = 0 and no cones (most of the lit side) cost what an unguided
+    receiver costs. All lobes share one stratified (n, k, 2) uniform array: the
+    lobe of a slot is independent of its uniforms, so each lobe's samples sum to
+    an unbiased estimate of its part.
+    Returns E (r, 3), H (r, nc, 3), rays.
+    """
     from uberbake.encode.sh import sh_basis
 
     tex = base.texels
@@ -639,9 +733,11 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
     H = np.zeros((r, nc, 3))
     rays = 0
     K = cl.flux.size
-    use_guide = guided and K > 0
-    k_g = int(round(guide_fraction * k)) if use_guide else 0
-    k_h = k - k_g
+    use_guide = guided and K > 0 and guide_fraction > 0
+    gf = float(np.clip(guide_fraction, 0.0, 1.0))
+    lo, hi = box
+    rect = _opening_rect(lo, hi)
+    slot = (np.arange(k) * _PHI) % 1.0
     step = max(1, _CHUNK_RAYS // k)
     for a in range(0, r, step):
         b = min(r, a + step)
@@ -649,42 +745,55 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
         p = tex.position[idx].astype(np.float64)
         nrm = tex.normal[idx].astype(np.float64)
         gn = tex.geo_normal[idx].astype(np.float64)
-        parts = []
-        if k_h:
-            dh, _ = sampling.gather_directions(nrm, k_h, rng, cosine_fraction=cosine_fraction)
-            parts.append(dh)
-        if k_g:
-            P, omc, axes, q_b = _guide_weights(p, nrm, cl, box)
-            om_g = _box_solid_angles(p, faces, *box)
-            om_g = np.where(om_g > _MIN_SPHERICAL, om_g, 0.0)
-            has_c = P.sum(1) > 0
-            has_b = om_g.sum(1) > 0
-            q_b = np.where(has_b, np.where(has_c, q_b, 1.0), 0.0)
-            has = has_c | has_b
-            dc = _sample_guide(P, omc, axes, k_g, rng)
-            db, _ = _sample_box(p, om_g, faces, k_g, rng)
-            dh2, _ = sampling.gather_directions(nrm, k_g, rng, cosine_fraction=cosine_fraction)
-            ug = rng.random((b - a, k_g))
-            qc = np.where(has_c, cluster_share, 0.0)
-            # opening lobe with prob q_b, else clusters with prob qc, else the hemisphere
-            dg = np.where((ug < q_b[:, None])[..., None], db,
-                          np.where((ug < (q_b + (1.0 - q_b) * qc)[:, None])[..., None], dc, dh2))
-            # receivers with no usable lobe fall back to the hemisphere for those rays
-            if (~has).any():
-                dfb, _ = sampling.gather_directions(nrm[~has], k_g, rng, cosine_fraction=cosine_fraction)
-                dg[~has] = dfb
-            parts.append(dg)
-        dirs = _unit(np.concatenate(parts, axis=1))                              # (n, k, 3)
+        m = b - a
+        u = sampling.stratified_2d(m, k, rng)
+        dl, _ = sampling.mixture_hemisphere(u, cosine_fraction)
+        dirs = _unit(sampling.to_world(dl, nrm[:, None, :]))                    # (m, k, 3)
+        a_b = np.zeros(m)
+        a_c = np.zeros(m)
+        rows_c = np.zeros(0, np.int64)
+        gb = rows_c
+        if use_guide:
+            q = _opening_share(p, nrm, cl, box)
+            omega = _rect_solid_angle(p, rect)
+            inside = np.all((p >= lo) & (p <= hi), axis=1)
+            cn = np.stack([rect[0], rect[0] + rect[1], rect[0] + rect[2], rect[0] + rect[1] + rect[2]])
+            sees = (np.einsum("ncj,nj->nc", cn[None] - p[:, None], nrm) > 0).any(1)
+            a_b = np.where((omega > 0) & ~inside & sees, gf * q, 0.0)
+            if cluster_share > 0:
+                a_c = gf * (1.0 - q) * float(cluster_share)
+            v = (slot[None, :] + rng.random((m, 1))) % 1.0                     # (m, k)
+            in_b = v < a_b[:, None]
+            in_c = (~in_b) & (v < (a_b + a_c)[:, None])
+            gb = np.flatnonzero(a_b > 0)
+            if gb.size:
+                ri, si, db = _sample_rect(p[gb], u[gb], in_b[gb], rect, omega[gb])
+                dirs[gb[ri], si] = db
+            rows_c = np.flatnonzero(a_c > 0)
+            if rows_c.size:
+                P, omc, axes, _ = _guide_weights(p[rows_c], nrm[rows_c], cl, box)
+                has_c = P.sum(1) > 0
+                a_c[rows_c[~has_c]] = 0.0
+                in_c[rows_c[~has_c]] = False
+                lc, sc = np.nonzero(in_c[rows_c])
+                if lc.size:
+                    cdf = np.cumsum(P[lc], axis=1)
+                    pick = np.minimum((rng.random((lc.size, 1)) >= cdf).sum(1), P.shape[1] - 1)
+                    uu = u[rows_c[lc], sc]
+                    o = omc[lc, pick]
+                    loc, _ = sampling.uniform_cone(uu, 1.0 - o, one_minus_cos_max=o)
+                    dirs[rows_c[lc], sc] = _unit(sampling.to_world(loc, axes[lc, pick]))
         cos = np.einsum("nkj,nj->nk", dirs, nrm)
-        ph = sampling.mixture_pdf(cos, cosine_fraction)
-        if k_g:
-            pg = ((1.0 - q_b) * qc)[:, None] * _guide_pdf(dirs, P, omc, axes) \
-                + ((1.0 - q_b) * (1.0 - qc))[:, None] * ph + q_b[:, None] * _box_pdf(p, dirs, om_g, *box)
-            kh_eff = np.where(has, k_h, k)[:, None]
-            kg_eff = np.where(has, k_g, 0)[:, None]
-            denom = kh_eff * ph + kg_eff * pg
-        else:
-            denom = k * ph
+        a_h = 1.0 - a_b - a_c
+        mix = a_h[:, None] * sampling.mixture_pdf(cos, cosine_fraction)
+        if use_guide and gb.size:
+            mix[gb] += a_b[gb, None] * _rect_pdf(p[gb], dirs[gb], rect, omega[gb])
+        if rows_c.size:
+            live = rows_c[a_c[rows_c] > 0]
+            if live.size:
+                sel = np.searchsorted(rows_c, live)
+                mix[live] += a_c[live, None] * _guide_pdf(dirs[live], P[sel], omc[sel], axes[sel])
+        denom = k * mix
         ok = (denom > 0) & (cos > 0) & (np.einsum("nkj,nj->nk", dirs, gn) > 0)
         ri, si = np.nonzero(ok)
         if ri.size == 0:
@@ -698,9 +807,9 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
         c = cos[ri, si] * wgt
         Y = sh_basis(d, sh_order) * wgt[:, None]
         for ch in range(3):
-            E[a:b, ch] += np.bincount(ri, c * surf[:, ch], minlength=b - a)
-            for q in range(nc):
-                H[a:b, q, ch] += np.bincount(ri, Y[:, q] * surf[:, ch], minlength=b - a)
+            E[a:b, ch] += np.bincount(ri, c * surf[:, ch], minlength=m)
+            for qq in range(nc):
+                H[a:b, qq, ch] += np.bincount(ri, Y[:, qq] * surf[:, ch], minlength=m)
         progress("door bounce", b, r)
     return E, H, rays
 
@@ -708,7 +817,7 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
 # -- the bake ---------------------------------------------------------------------------------
 def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.random.Generator,
               guided: bool = True, progress=None, n_direct: int | None = None, n_gather: int | None = None,
-              n_photons: int | None = None, guide_fraction: float = 0.5, cluster_share: float = 0.25,
+              n_photons: int | None = None, guide_fraction: float = 0.9, cluster_share: float = 0.0,
               cull_fraction: float | None = None, cluster_size: float | None = None,
               extra_blockers: np.ndarray | None = None, cosine_fraction: float = 0.75) -> DoorContribution:
     """Bake door ``scene.doors[door_index]``'s contribution S_door over the closed base.
@@ -723,10 +832,13 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
     n_direct : rays toward the opening per receiver (default settings.gather_samples).
     n_gather : bounce gather rays per receiver (default settings.gather_samples).
     n_photons : shadow photons (default 8 per direct receiver, at least 2^14).
-    guide_fraction : share of the gather rays drawn from the guide (0..1).
-    cluster_share : within the guide, the share of rays aimed at same-side photon
-        clusters (the rest of the guide's same-side share uses the hemisphere;
-        light from the far side of the opening is aimed through the opening).
+    guide_fraction : share of a receiver's gather rays aimed at the opening when
+        all of its photon-cluster score lies beyond the opening's plane; a receiver
+        with share q of its score there aims guide_fraction * q of them (0..1; the
+        rest use the defensive hemisphere mixture, which keeps every weight bounded).
+    cluster_share : share of the remaining guide rays, guide_fraction * (1 - q),
+        aimed at cones around the receiver's best same-side photon clusters.
+        Default 0: the cones cost more than they save (docs/doors.md).
     cull_fraction : receivers whose solid angle of the opening box is below
         pi * cull_fraction (irradiance bound below cull_fraction of a hemisphere of
         the brightest radiance seen through it), and bounce receivers whose
