@@ -5,8 +5,13 @@ triangles in all, quads, so every face is triangulated), then times
 
 * baseline: traverse + ``points`` / ``faceVertexCounts`` / ``faceVertexIndices`` as numpy
   arrays + each mesh's world transform (``UsdGeom.XformCache``);
-* ``read_stage``: the whole reader (validation, triangulation, normals, UVs, materials,
-  flat world arrays, hash);
+* ``read_stage``: the reader as called. It computes every ``MeshData`` (validation,
+  triangulation, degenerate test, normals, UVs, materials, corner ids), the bounds, lights,
+  schema prims and ``input_hash``; it does **not** compute the five flat ray-tracing arrays
+  (``tri_vertices`` (T,3,3) float64 world corners, ``tri_mesh``, ``tri_local``,
+  ``tri_instance``, ``tri_material``): they are a deferred value computed on first read;
+* ``read_stage + flat arrays``: the same plus the first read of those five arrays, i.e. the
+  full cost of the old eager output (what a bake pays: every baker reads them);
 * optionally ``--reference FILE``: another version of ``uberbake/usd_io/read.py`` (e.g. the
   previous commit's, ``git show HEAD~1:uberbake/usd_io/read.py > /tmp/read_ref.py``), timed the
   same way on the same stage, so before/after figures come from one run.
@@ -16,7 +21,8 @@ The steps are timed round-robin (one repetition of each, then the next) and the 
 "cpu" is the process CPU time of that best run (all threads).
 
 Usage: python benchmarks/reader.py [--small N] [--big N] [--repeat R] [--reference FILE]
-Prints a table; the target is read_stage / baseline <= 3 (docs/reader.md).
+Prints a table; the target is read_stage / baseline <= 3 (docs/reader.md); the row with the flat
+arrays read is the honest whole cost.
 """
 from __future__ import annotations
 
@@ -112,12 +118,20 @@ def floor(path: str) -> float:
     return time.perf_counter() - t0
 
 
-def reader(path: str, read_stage=None) -> tuple[float, int]:
+FLAT = ("tri_vertices", "tri_mesh", "tri_local", "tri_instance", "tri_material")
+
+
+def reader(path: str, read_stage=None, flat: bool = False) -> tuple[float, int]:
+    """Time ``read_stage(path)``; ``flat``: also read the five flat arrays (computing them if
+    they were deferred) inside the timed region."""
     if read_stage is None:
         from uberbake.usd_io.read import read_stage
 
     t0 = time.perf_counter()
     scene = read_stage(path)
+    if flat:
+        arrays = [getattr(scene, n) for n in FLAT]
+        assert arrays[0].shape == (scene.n_triangles, 3, 3)
     return time.perf_counter() - t0, scene.n_triangles
 
 
@@ -149,9 +163,10 @@ def main(argv=None) -> int:
         from pxr import Sdf
 
         steps = [("baseline (USD arrays + xform)", baseline), ("floor (+ fan + world (T,3,3))", floor),
-                 ("read_stage", reader)]
+                 ("read_stage (flat deferred)", reader),
+                 ("read_stage + flat arrays", lambda p: reader(p, flat=True))]
         if ref is not None:
-            steps.append(("reference read_stage", lambda p: reader(p, ref)))
+            steps.append(("reference read_stage + flat", lambda p: reader(p, ref, flat=True)))
         best = {name: (float("inf"), 0.0, None) for name, _ in steps}
         for _ in range(a.repeat):
             for name, fn in steps:
@@ -172,12 +187,17 @@ def main(argv=None) -> int:
     for name, _ in steps:
         t, cpu, _n = best[name]
         print(f"{name:<32}{t:>9.3f}{cpu:>8.3f}{tris / t / 1e6:>10.2f}{t / t_base:>12.2f}")
-    t_read = best["read_stage"][0]
-    print(f"read_stage / baseline = {t_read / t_base:.2f} (target <= 3); "
-          f"read_stage / floor = {t_read / best[steps[1][0]][0]:.2f}")
+    t_read = best[steps[2][0]][0]
+    t_full = best[steps[3][0]][0]
+    print(f"read_stage / baseline = {t_read / t_base:.2f} (target <= 3; flat arrays deferred); "
+          f"read_stage + flat arrays / baseline = {t_full / t_base:.2f}; "
+          f"read_stage + flat / floor = {t_full / best[steps[1][0]][0]:.2f}")
     if ref is not None:
-        print(f"reference / read_stage = {best['reference read_stage'][0] / t_read:.2f}x")
-    ok = best["read_stage"][2] == tris and (ref is None or best["reference read_stage"][2] == tris)
+        print(f"reference / (read_stage + flat) = {best[steps[4][0]][0] / t_full:.2f}x")
+    print("read_stage computes every MeshData (triangles, normals, UVs, materials, corner ids), bounds, lights, "
+          "schema prims and input_hash; the five flat arrays (tri_vertices (T,3,3) float64, tri_mesh, tri_local, "
+          "tri_instance, tri_material) are computed on their first read (row 'read_stage + flat arrays').")
+    ok = all(best[name][2] == tris for name, _ in steps[2:])
     return 0 if ok else 1
 
 

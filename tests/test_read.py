@@ -590,3 +590,119 @@ def test_batched_first_error_in_mesh_order_wins(new_stage):
     bad_schema.GetPrim().GetAttribute(schema.LM_TEXEL_DENSITY_SCALE).Set(1.0)
     with pytest.raises(errors.GeometryError, match=r"Q3.*out of range \[0, 4\) \(min 0, max 9\)"):
         read_stage(s)
+
+
+# ----------------------------------------------------------------------------- deferred flat arrays, input_hash
+
+
+def test_flat_arrays_are_deferred_until_first_read(new_stage):
+    import dataclasses
+    import pickle
+
+    s = _mixed_stage(new_stage())
+    scene = read_stage(s)
+    assert not scene.flat_arrays_computed
+    T = sum(m.n_triangles * len(m.instances) for m in scene.meshes)
+    assert scene.n_triangles == T and not scene.flat_arrays_computed       # no computation needed
+    tv = scene.tri_vertices
+    assert scene.flat_arrays_computed and tv.shape == (T, 3, 3) and tv.dtype == np.float64
+    assert scene.tri_vertices is tv                                          # computed once, kept
+    for f in ("tri_mesh", "tri_local", "tri_instance", "tri_material"):
+        assert getattr(scene, f).shape == (T,) and getattr(scene, f).dtype == np.int32, f
+    # the flat arrays are exactly what an eager reader wrote: points @ A + t per instance
+    for i, m in enumerate(scene.meshes):
+        for k, M in enumerate(m.instances):
+            sel = (scene.tri_mesh == i) & (scene.tri_instance == k)
+            np.testing.assert_allclose(scene.tri_vertices[sel], m.points[m.triangles] @ M[:3, :3] + M[3, :3],
+                                       atol=1e-12)
+    lo, hi = tv.reshape(-1, 3).min(0), tv.reshape(-1, 3).max(0)
+    np.testing.assert_array_equal(scene.bounds_min, lo)
+    np.testing.assert_array_equal(scene.bounds_max, hi)
+    # a fresh (deferred) scene pickles, copies and replaces with its arrays computed
+    fresh = read_stage(s)
+    back = pickle.loads(pickle.dumps(fresh))
+    np.testing.assert_array_equal(back.tri_vertices, tv)
+    assert isinstance(back.__dict__["tri_mesh"], np.ndarray)
+    other = dataclasses.replace(read_stage(s), up_axis="X")
+    np.testing.assert_array_equal(other.tri_local, scene.tri_local)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        scene.tri_vertices = tv
+
+
+def test_faceted_normals_are_a_broadcast_of_the_triangle_normal(new_stage):
+    s = new_stage()
+    pts = [(0, 0, 0), (1, 0, 0), (1, 1, 1), (0, 1, 1), (1, -1, 1), (0, -1, 1)]
+    add_mesh(s, "/F", pts, [4, 4], [0, 1, 2, 3, 5, 4, 1, 0], scheme="none")
+    add_mesh(s, "/G", pts, [3], [0, 1, 2], scheme="none")
+    scene = read_stage(s)
+    for m in scene.meshes:
+        v = m.points[m.triangles]
+        assert m.normals.shape == (m.n_triangles, 3, 3) and m.normals.dtype == np.float32
+        np.testing.assert_allclose(m.normals, np.repeat(geometric_normals(v)[:, None], 3, axis=1), atol=1e-6)
+        assert not m.normals.flags.writeable                                 # a view: read, never write
+    with pytest.raises(ValueError):
+        scene.meshes[0].normals[0, 0, 0] = 1.0
+
+
+def _hash_stage(s, **change):
+    """A small stage with every kind of mesh input; ``change`` picks one thing to alter."""
+    c = dict(point=0.0, index_rot=False, st=0.5, scheme="none", left=False, normal=1.0, color=0.2, density=1.0,
+             receive="lightmap", tx=3.0, hole=None, uv_interp="vertex", instanced_tx=0.0, subset=0)
+    c.update(change)
+    pts = [(0, 0, c["point"]), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)]
+    idx = [1, 4, 5, 2] if not c["index_rot"] else [4, 5, 2, 1]
+    m = add_mesh(s, "/M", pts, [4, 4], [0, 1, 2, 3] + idx, scheme=c["scheme"])
+    if c["left"]:
+        m.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    if c["hole"] is not None:
+        m.CreateHoleIndicesAttr([c["hole"]])
+    n = UsdGeom.PrimvarsAPI(m).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, c["uv_interp"])
+    n.Set([(c["st"], 0)] + [(0, 0)] * (5 if c["uv_interp"] == "vertex" else 7))
+    m.CreateDisplayColorAttr([(c["color"], 0.4, 0.6)])
+    UsdShade.MaterialBindingAPI.Apply(m.GetPrim())
+    sub = UsdShade.MaterialBindingAPI(m).CreateMaterialBindSubset("red", Vt.IntArray([c["subset"]]))
+    UsdShade.MaterialBindingAPI.Apply(sub.GetPrim()).Bind(_preview_material(s, "/Looks/Red", diffuse=(1, 0, 0)))
+    m.GetPrim().CreateAttribute(schema.LM_TEXEL_DENSITY_SCALE, Sdf.ValueTypeNames.Float).Set(c["density"])
+    m.GetPrim().CreateAttribute(schema.LM_RECEIVE, Sdf.ValueTypeNames.Token).Set(c["receive"])
+    UsdGeom.Xformable(m).AddTranslateOp().Set(Gf.Vec3d(c["tx"], 0, 0))
+    q = unit_quad(s, "/N")
+    q.CreateNormalsAttr([(0, 0, c["normal"])] * 4)
+    q.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    _instanced_stage(s, n=2)
+    UsdGeom.Xformable(s.GetPrimAtPath("/World/Chair1")).GetOrderedXformOps()[0].Set(Gf.Vec3d(3 + c["instanced_tx"], 0, 0))
+    return s
+
+
+def test_input_hash_follows_every_authored_mesh_input(new_stage):
+    base = read_stage(_hash_stage(new_stage("a.usda"))).input_hash
+    assert read_stage(_hash_stage(new_stage("b.usda"))).input_hash == base          # deterministic
+    changes = dict(point=0.25, index_rot=True, st=0.75, scheme="catmullClark", left=True, normal=-1.0, color=0.3,
+                   density=2.0, receive="localGrid", tx=4.0, hole=1, uv_interp="faceVarying", instanced_tx=1.0,
+                   subset=1)
+    seen = {base}
+    for k, v in changes.items():
+        h = read_stage(_hash_stage(new_stage(f"{k}.usda"), **{k: v})).input_hash
+        assert h not in seen, k
+        seen.add(h)
+
+
+def test_binding_on_a_typeless_ancestor_or_instance_is_found(new_stage):
+    # ComputeBoundMaterials is skipped only when no traversed prim authors a material:binding*
+    s = new_stage()
+    red = _preview_material(s, "/Looks/Red", diffuse=(1, 0, 0))
+    s.DefinePrim("/G")                                    # typeless: not imageable
+    unit_quad(s, "/G/Q")
+    UsdShade.MaterialBindingAPI.Apply(s.GetPrimAtPath("/G")).Bind(red)
+    _instanced_stage(s, n=2)
+    scene = read_stage(s)
+    by = {m.path: m for m in scene.meshes}
+    r = [m.path for m in scene.materials].index("/Looks/Red")
+    np.testing.assert_array_equal(by["/G/Q"].material, [r, r])
+    assert (by["/World/Chair0/Seat"].material == -1).all()
+    UsdShade.MaterialBindingAPI(s.GetPrimAtPath("/G")).UnbindAllBindings()
+    UsdShade.MaterialBindingAPI.Apply(s.GetPrimAtPath("/World/Chair0")).Bind(red)   # the instance root
+    by = {m.path: m for m in read_stage(s).meshes}
+    assert (by["/World/Chair0/Seat"].material == 0).all() and (by["/G/Q"].material == -1).all()
+    UsdShade.MaterialBindingAPI(s.GetPrimAtPath("/G")).UnbindAllBindings()
+    UsdShade.MaterialBindingAPI(s.GetPrimAtPath("/World/Chair0")).UnbindAllBindings()
+    assert all((m.material == -1).all() for m in read_stage(s).meshes)

@@ -15,9 +15,64 @@
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
+
+
+class Deferred:
+    """Arrays computed together on first use: ``fn() -> dict name -> array`` runs once (thread
+    safe), then the result is kept and ``fn`` dropped. ``length`` is the number of rows the
+    arrays will have (so ``BakeScene.n_triangles`` needs no computation).
+
+    ``read_stage`` passes one ``Deferred`` for the flat ray-tracing arrays of ``BakeScene``;
+    anyone may pass plain arrays instead (the field then behaves as an ordinary field).
+    """
+
+    __slots__ = ("_fn", "_value", "_lock", "length")
+
+    def __init__(self, fn, length: int):
+        self._fn, self._value, self._lock, self.length = fn, None, threading.Lock(), int(length)
+
+    @property
+    def computed(self) -> bool:
+        return self._fn is None
+
+    def get(self, name: str):
+        if self._fn is not None:
+            with self._lock:
+                if self._fn is not None:
+                    self._value = self._fn()
+                    self._fn = None
+        return self._value[name]
+
+
+class _LazyField:
+    """Data descriptor for a frozen-dataclass field whose value may be a ``Deferred``: the first
+    read computes it and keeps the array (reads are then a dict look-up). The field stays a
+    required ``__init__`` argument; ``dataclasses.replace``, ``==``, ``repr`` and pickling see
+    the computed array."""
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            raise AttributeError(self.name)        # no class-level default: the field stays required
+        v = obj.__dict__[self.name]
+        if isinstance(v, Deferred):
+            v = v.get(self.name)
+            obj.__dict__[self.name] = v
+        return v
+
+    def __set__(self, obj, value):                 # only reached from the dataclass __init__
+        obj.__dict__[self.name] = value
+
+
+def _resolved_state(obj) -> dict:
+    """``obj.__dict__`` with every ``Deferred`` computed (for pickling / copying)."""
+    return {k: (getattr(obj, k) if isinstance(v, Deferred) else v) for k, v in obj.__dict__.items()}
 
 
 @dataclass(frozen=True)
@@ -214,6 +269,10 @@ class BakeScene:
     tri_local : (T,) int32 triangle index within its mesh.
     tri_instance : (T,) int32 instance index within its mesh.
     tri_material : (T,) int32 material index (-1 default grey 0.5).
+
+    The five flat arrays may be given as one ``Deferred`` (``read_stage`` does): they are then
+    computed together on the first read of any of them and kept (docs/reader.md, "Flat
+    arrays"). Reading them looks the same either way; ``flat_arrays_computed`` tells which.
     """
 
     stage_path: str
@@ -228,11 +287,11 @@ class BakeScene:
     doors: tuple
     probe_volumes: tuple
     settings: StageSettings
-    tri_vertices: np.ndarray
-    tri_mesh: np.ndarray
-    tri_local: np.ndarray
-    tri_instance: np.ndarray
-    tri_material: np.ndarray
+    tri_vertices: np.ndarray = _LazyField()
+    tri_mesh: np.ndarray = _LazyField()
+    tri_local: np.ndarray = _LazyField()
+    tri_instance: np.ndarray = _LazyField()
+    tri_material: np.ndarray = _LazyField()
     bounds_min: np.ndarray
     bounds_max: np.ndarray
     diagnostics: tuple = ()
@@ -240,7 +299,17 @@ class BakeScene:
 
     @property
     def n_triangles(self) -> int:
-        return int(self.tri_vertices.shape[0])
+        v = self.__dict__["tri_vertices"]
+        return v.length if isinstance(v, Deferred) else int(v.shape[0])
+
+    @property
+    def flat_arrays_computed(self) -> bool:
+        """False while the flat arrays are still a pending ``Deferred``."""
+        v = self.__dict__["tri_vertices"]
+        return not isinstance(v, Deferred) or v.computed
+
+    def __getstate__(self):
+        return _resolved_state(self)
 
     @property
     def diagonal(self) -> float:

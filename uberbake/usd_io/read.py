@@ -149,6 +149,7 @@ def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
 # Meshes are batched until their face vertices reach this many (then the batch is read).
 BATCH_FACE_VERTICES = 1 << 22
 _LM_NAMES = (schema.LM_RECEIVE, schema.LM_TEXEL_DENSITY_SCALE, schema.LM_UV_PRIMVAR, schema.LM_CASTS_SHADOWS)
+_LM_SET = frozenset(_LM_NAMES)
 _LM_DEFAULT = (str(FALLBACKS[schema.LM_RECEIVE]), float(FALLBACKS[schema.LM_TEXEL_DENSITY_SCALE]),
                str(FALLBACKS[schema.LM_UV_PRIMVAR] or schema.DEFAULT_LIGHTMAP_UV),
                bool(FALLBACKS[schema.LM_CASTS_SHADOWS]))
@@ -172,21 +173,34 @@ def _seg_sum(x: np.ndarray, off: np.ndarray) -> np.ndarray:
     return cs[off[1:]] - cs[off[:-1]]
 
 
-def _tri_cross(P: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(t, 3) float64 (p1 - p0) x (p2 - p0) of triangles ``tri`` (t, 3) int into points ``P``
-    (p, 3) float64; the same arithmetic as ``np.cross`` (a1 b2 - a2 b1, ...), with row gathers."""
-    p0 = np.take(P, tri[:, 0], axis=0)
-    a = np.take(P, tri[:, 1], axis=0)
-    a -= p0
-    b = np.take(P, tri[:, 2], axis=0)
-    b -= p0
-    out = np.empty_like(a)
-    tmp = np.empty(len(a))
-    for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
-        np.multiply(a[:, j], b[:, k], out=out[:, i])
-        np.multiply(a[:, k], b[:, j], out=tmp)
-        out[:, i] -= tmp
-    return out
+_CHUNK = 1 << 13        # rows per chunk of the triangle kernels (temporaries stay in cache)
+
+
+def _tri_cross(P: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cross products and their squared lengths of triangles ``tri`` (t, 3) int into points ``P``
+    (p, 3) float64: ((t, 3) float64 (p1 - p0) x (p2 - p0), (t,) float64 |cross|^2). The same
+    arithmetic as ``np.cross`` (a1 b2 - a2 b1, ...) and ``einsum('ij,ij->i')``, row by row, in
+    chunks of ``_CHUNK`` triangles (a loop over chunks, not triangles) so the gathered corners stay
+    in cache."""
+    t = len(tri)
+    out = np.empty((t, 3))
+    a2 = np.empty(t)
+    tmp = np.empty(min(t, _CHUNK))
+    for c0 in range(0, t, _CHUNK):
+        tr = tri[c0:c0 + _CHUNK]
+        n = len(tr)
+        p0 = np.take(P, tr[:, 0], axis=0)
+        a = np.take(P, tr[:, 1], axis=0)
+        a -= p0
+        b = np.take(P, tr[:, 2], axis=0)
+        b -= p0
+        o, tm = out[c0:c0 + n], tmp[:n]
+        for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
+            np.multiply(a[:, j], b[:, k], out=o[:, i])
+            np.multiply(a[:, k], b[:, j], out=tm)
+            o[:, i] -= tm
+        np.einsum("ij,ij->i", o, o, out=a2[c0:c0 + n])
+    return out, a2
 
 
 def _size_ok(n: int, interp: str, n_points: int, n_corners: int, n_faces: int) -> bool:
@@ -300,39 +314,76 @@ class _World:
         return w
 
 
-def _hash_meshes(h: "_Hasher", records):
-    """The mesh records' part of input_hash (docs/reader.md)."""
-    for m in records:
-        h.add(m.path, m.points, m.triangles, m.normals, m.uv_sets, m.material, m.instances, m.receive,
-              m.texel_density_scale, m.lightmap_uv, m.casts_shadows)
+HASH_VERSION = "uberbake-scene-v2"
+_STREAMS = ("points", "counts", "indices", "holes", "normals", "uv", "material", "instances")
 
 
-class _Background:
-    """Run ``fn(*args)`` on a thread when the machine has more than one core (else at once);
-    ``join`` waits and re-raises what it raised."""
+class _MeshHash:
+    """The mesh part of input_hash (docs/reader.md, "input_hash"): the *authored* mesh inputs,
+    one sha256 stream per kind of array (``_STREAMS``), each the concatenation over meshes in
+    mesh order (so it does not depend on how meshes are batched), plus ``meta``, one tuple of
+    scalars per mesh (sizes, flags, names, settings) that makes the boundaries unambiguous.
 
-    def __init__(self, fn, *args):
+    Arrays are hashed on a worker thread (hashlib lets go of the GIL for large buffers) while
+    the reader goes on; on a one-core machine they are hashed at once. ``digests`` waits.
+    """
+
+    def __init__(self):
+        self.h = {k: hashlib.sha256() for k in _STREAMS}
+        self.meta: list = []
+        self._pending: dict = {}
+        self._q = None
         self._exc = None
-        self._thread = None
         if (os.cpu_count() or 1) > 1:
+            import queue
             import threading
 
-            self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True)
+            self._q = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._run, daemon=True)
             self._thread.start()
+
+    def _run(self):
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            if self._exc is None:
+                try:
+                    item[0].update(item[1])
+                except BaseException as exc:  # pragma: no cover - re-raised by digests
+                    self._exc = exc
+
+    def feed(self, stream: str, a: np.ndarray, later: bool = False):
+        """Append array ``a``'s bytes (C order) to ``stream``; ``a`` must not change afterwards.
+        ``later``: keep it until ``flush`` (small arrays are joined into one buffer per stream, so
+        the worker thread takes the GIL a few times per batch, not once per mesh)."""
+        if a.size == 0:
+            return
+        b = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+        if later:
+            self._pending.setdefault(stream, []).append(b)
+        elif self._q is None:
+            self.h[stream].update(b)
         else:
-            self._run(fn, args)
+            self._q.put((self.h[stream], b))
 
-    def _run(self, fn, args):
-        try:
-            fn(*args)
-        except BaseException as exc:  # pragma: no cover - re-raised by join
-            self._exc = exc
+    def flush(self):
+        for stream, parts in self._pending.items():
+            self.feed(stream, np.concatenate(parts) if len(parts) > 1 else parts[0])
+        self._pending = {}
 
-    def join(self):
-        if self._thread is not None:
+    def close(self):
+        """Stop the worker (after what was fed); safe to call twice."""
+        if self._q is not None:
+            self._q.put(None)
             self._thread.join()
+            self._q = None
+
+    def digests(self) -> list[str]:
+        self.close()
         if self._exc is not None:  # pragma: no cover
             raise self._exc
+        return [self.h[k].hexdigest() for k in _STREAMS]
 
 
 class _Hasher:
@@ -390,7 +441,10 @@ class _Hasher:
 
 class _Reader:
     def __init__(self, stage, time, strict, progress):
-        from pxr import UsdGeom
+        from pxr import UsdGeom, UsdLux, UsdShade
+
+        self._UsdGeom, self._UsdShade, self._MeshLightAPI = UsdGeom, UsdShade, UsdLux.MeshLightAPI
+        self._left_handed, self._scheme_none = UsdGeom.Tokens.leftHanded, UsdGeom.Tokens.none
 
         self.stage = stage
         self.time = time
@@ -404,6 +458,11 @@ class _Reader:
         self.unsupported: dict[str, list] = {}
         self.mesh_light_prims: set[str] = set()
         self.subset_parents: set = set()          # Sdf.Path of every prim with a GeomSubset child
+        # whether any traversed prim authors a material:binding* property; if none does (the
+        # traversal visits every ancestor of every mesh and instance proxy), no mesh has a bound
+        # material and ComputeBoundMaterials is skipped
+        self.any_binding = False
+        self.mesh_hash = _MeshHash()
         self._sink: list | None = None            # where warn() goes while a mesh is being read
 
     # -- diagnostics
@@ -458,6 +517,10 @@ class _Reader:
                     pa = img.GetPurposeAttr()
                     if "purpose" in names and pa.HasAuthoredValue():
                         purpose = str(pa.Get())
+            elif not self.any_binding:
+                names = prim.GetAuthoredPropertyNames()
+            if not self.any_binding and names and "material:binding" in " ".join(names):
+                self.any_binding = True            # (a superset of the binding names: safe)
             purposes[path] = purpose
             if prim.IsInstance():
                 instances.append((prim, purpose))
@@ -763,7 +826,7 @@ class _Reader:
     def lightmap_settings(self, prim, names=None):
         """(receive, texel_density_scale, lightmap_uv, casts_shadows), validated. ``names`` (the
         prim's authored property names) lets a prim with none of them skip every lookup."""
-        if names is not None and not any(n in names for n in _LM_NAMES):
+        if names is not None and _LM_SET.isdisjoint(names):
             return _LM_DEFAULT
         receive = str(self.attr_or_fallback(prim, schema.LM_RECEIVE))
         if receive not in schema.RECEIVE_MODES:
@@ -788,7 +851,7 @@ class _Reader:
         """USD reads of one mesh: geometry, normals and UV primvars (sizes checked), material
         binding, GeomSubset bindings. Fills ``job``; raises nothing for bad geometry (that is
         ``mesh_batch``'s job, so that errors come in mesh order)."""
-        from pxr import UsdGeom, UsdLux, UsdShade
+        UsdGeom, UsdShade = self._UsdGeom, self._UsdShade
 
         t = self.time
         prim, names = job.prim, job.names
@@ -806,9 +869,9 @@ class _Reader:
             if holes is not None and len(holes):
                 job.holes = np.asarray(holes, dtype=np.int64).reshape(-1)
         if "orientation" in names:
-            job.left = get("orientation").Get(t) == UsdGeom.Tokens.leftHanded
+            job.left = get("orientation").Get(t) == self._left_handed
         if "subdivisionScheme" in names:
-            job.faceted = get("subdivisionScheme").Get(t) == UsdGeom.Tokens.none
+            job.faceted = get("subdivisionScheme").Get(t) == self._scheme_none
         shown = job.shown
 
         # normals: primvars:normals wins over normals (sizes are checked here, gathered later)
@@ -868,7 +931,7 @@ class _Reader:
                                         self.bound_material(subset.GetPrim())))
         finally:
             self._sink = None
-        job.mesh_light = prim.HasAPI(UsdLux.MeshLightAPI)
+        job.mesh_light = prim.HasAPI(self._MeshLightAPI)
         if not job.mesh_light:          # a mesh light's own errors come first (see mesh_batch)
             job.lm = self.lightmap_settings(prim, names)
 
@@ -963,6 +1026,10 @@ class _Reader:
         if bad.any():
             self.validate_mesh(jobs[int(np.argmax(bad))])
             raise AssertionError("batched geometry check disagrees with validate_mesh")  # pragma: no cover
+        hsh = self.mesh_hash
+        hsh.feed("points", P)
+        hsh.feed("counts", counts)
+        hsh.feed("indices", idx.astype(np.int32, copy=False))       # (an empty mesh's is int64)
 
         # 2. fan triangulation of every face of the batch (global face / corner / point ids)
         hole = None
@@ -1003,8 +1070,7 @@ class _Reader:
         tri_g = tri_l if M == 1 else tri_l + np.repeat(poff[:-1].astype(it), tcount0)[:, None]
 
         # 3. degenerate triangles (zero area in object space) are dropped
-        cross = _tri_cross(P, tri_g)
-        twice_area2 = np.einsum("ij,ij->i", cross, cross)
+        cross, twice_area2 = _tri_cross(P, tri_g)
         has_p = np.flatnonzero(n_p > 0)
         ext = np.zeros(M)
         if len(has_p):
@@ -1035,7 +1101,9 @@ class _Reader:
         # 4. normals (object space): authored, computed faceted (per face) or smooth (area
         # weighted per face, summed at the points)
         mode = np.array([0 if j.nrm is not None else (1 if j.faceted else 2) for j in jobs], dtype=np.int8)
-        normals = np.empty((T, 3, 3), dtype=np.float32)
+        all_faceted = bool((mode == 1).all())
+        # all faceted: one normal per triangle, broadcast over its corners (a read-only view)
+        normals = None if all_faceted else np.empty((T, 3, 3), dtype=np.float32)
         if (mode > 0).any():
             if uniform and all_kept:
                 fn_raw = cross[0::nv - 2].copy()            # sum of each face's nv - 2 triangles, in order
@@ -1056,8 +1124,8 @@ class _Reader:
         m_tri = np.repeat(mode, tcount) if len(np.unique(mode)) > 1 else None   # only when mixed
         if (mode == 1).any():
             fn = _unit_rows(fn_raw, np.array([0.0, 0.0, 1.0])).astype(np.float32)
-            if (mode == 1).all():
-                np.take(fn, np.repeat(face, 3), axis=0, out=normals.reshape(-1, 3), mode="clip")
+            if all_faceted:
+                normals = np.broadcast_to(np.take(fn, face, axis=0)[:, None, :], (T, 3, 3))
             else:
                 s1 = np.flatnonzero(m_tri == 1)
                 normals[s1] = np.take(fn, face[s1], axis=0)[:, None, :]
@@ -1143,13 +1211,16 @@ class _Reader:
         if neg1.any():
             ft = np.repeat(neg1, tcount)
             sw = [0, 2, 1]
-            for a in {id(a): a for a in (triangles, corner_fv, normals, tri_g)}.values():   # tri_g may be triangles
+            # tri_g may be triangles; broadcast (faceted) normals are the same at every corner
+            for a in {id(a): a for a in (triangles, corner_fv, normals, tri_g) if a.flags.writeable}.values():
                 a[ft] = a[ft][:, sw]
             for vals, _, _, s in uv_out.values():
                 fs = ft if s is None else ft[s]
                 vals[fs] = vals[fs][:, sw]
+        self._hash_batch(jobs, face_mat, A, simple)
         toff_l = toff.tolist()
         poff_l = poff.tolist()
+        dropped_l, n_c_l, simple_l = dropped.tolist(), n_c.tolist(), simple.tolist()
         groups = []
         for k, j in enumerate(jobs):
             t0, t1 = toff_l[k], toff_l[k + 1]
@@ -1159,15 +1230,16 @@ class _Reader:
                 i = pos[k]
                 uv_sets[name] = vals[soff[i]:soff[i + 1]]
             receive, dens, lm_uv, casts = j.lm
+            nd = dropped_l[k]
             base = dict(points=P[poff_l[k]:poff_l[k + 1]], triangles=triangles[t0:t1],
                         face_of_triangle=face_l[t0:t1], normals=normals[t0:t1], uv_sets=uv_sets,
                         material=tri_mat[t0:t1], receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv,
-                        casts_shadows=casts, dropped_faces=int(dropped[k]), corner_fv=corner_fv[t0:t1],
-                        n_face_vertices=int(n_c[k]))
-            if dropped[k]:
-                j.w_geo.append(sc.Diagnostic("warning", j.shown, f"{int(dropped[k])} degenerate (zero-area or "
+                        casts_shadows=casts, dropped_faces=nd, corner_fv=corner_fv[t0:t1],
+                        n_face_vertices=n_c_l[k])
+            if nd:
+                j.w_geo.append(sc.Diagnostic("warning", j.shown, f"{nd} degenerate (zero-area or "
                                                                  f"<3-vertex) face(s) dropped"))
-            if simple[k]:
+            if simple_l[k]:
                 base["instances"] = A[k:k + 1]
                 base["instance_paths"] = (j.placements[0][1],)
                 groups.append([base])
@@ -1175,6 +1247,28 @@ class _Reader:
                 groups.append(_handedness_groups(base, j.placements))
         world = _World.build(P, tri_g, poff, toff, A, simple, tri_mat) if simple.any() else None
         return groups, world
+
+    def _hash_batch(self, jobs, face_mat, A, simple):
+        """Feed the rest of a batch's authored inputs to ``mesh_hash`` (points, counts and
+        indices are fed as soon as they are checked) and append one meta tuple per mesh."""
+        hsh = self.mesh_hash
+        for j in jobs:
+            if j.holes is not None:
+                hsh.feed("holes", j.holes, later=True)
+            if j.nrm is not None:
+                hsh.feed("normals", j.nrm[0], later=True)
+            for _name, v, _interp in j.uvs:
+                hsh.feed("uv", v, later=True)
+            pl = j.placements
+            hsh.meta.append((j.spath, j.pkey, len(j.pts), len(j.cnt), len(j.idx),
+                             0 if j.holes is None else len(j.holes), j.left, j.faceted,
+                             None if j.nrm is None else (j.nrm[1], len(j.nrm[0])),
+                             [(name, interp, v.dtype.str, v.shape) for name, v, interp in j.uvs],
+                             j.mesh_light, j.lm, len(pl), pl[0][1] if len(pl) == 1 else [ip for _, ip in pl]))
+        hsh.feed("material", face_mat)
+        hsh.feed("instances", A if simple.all() else np.concatenate(
+            [np.stack([m for m, _ in j.placements]) for j in jobs]))
+        hsh.flush()
 
     @staticmethod
     def _uniform_meshes(counts, valid, foff, n_f):
@@ -1253,7 +1347,10 @@ class _Reader:
 
         global _UV_ARRAYS
         _UV_ARRAYS = (Vt.Vec2fArray, Vt.Vec2dArray, Vt.Vec2hArray)
-        bound = UsdShade.MaterialBindingAPI.ComputeBoundMaterials([j.binding for j in jobs])[0] if jobs else []
+        if jobs and self.any_binding:
+            bound = UsdShade.MaterialBindingAPI.ComputeBoundMaterials([j.binding for j in jobs])[0]
+        else:
+            bound = [None] * len(jobs)
         groups: list = [None] * len(jobs)
         worlds: list = [None] * len(jobs)
         pending: list[int] = []
@@ -1469,6 +1566,68 @@ class _Reader:
 # ----------------------------------------------------------------------------- read_stage
 
 
+def _runs(flat_src):
+    """Runs of consecutive single-placement records of one batch (their triangles are contiguous
+    there): yields (_World, [mesh index in the batch], range of record indices)."""
+    i, n = 0, len(flat_src)
+    while i < n:
+        if flat_src[i] is None:
+            i += 1
+            continue
+        w = flat_src[i][0]
+        j = i + 1
+        while j < n and flat_src[j] is not None and flat_src[j][0] is w:
+            j += 1
+        yield w, [flat_src[r][1] for r in range(i, j)], range(i, j)
+        i = j
+
+
+def _flat_arrays(mesh_records, flat_src, counts) -> dict:
+    """The flat ray-tracing arrays of ``BakeScene`` (docs/reader.md, "Flat arrays"): mesh by mesh,
+    instance by instance, triangle by triangle. Returns name -> array (tri_vertices (T, 3, 3)
+    float64 world corners; tri_mesh, tri_local, tri_instance, tri_material (T,) int32)."""
+    T = int(sum(counts))
+    tri_vertices = np.empty((T, 3, 3), dtype=np.float64)
+    tri_mesh = np.empty(T, dtype=np.int32)
+    tri_local = np.empty(T, dtype=np.int32)
+    tri_instance = np.empty(T, dtype=np.int32)
+    tri_material = np.empty(T, dtype=np.int32)
+    rec_off = _offsets(np.asarray(counts, dtype=np.int64)).tolist()
+    for w, ks, rr in _runs(flat_src):
+        i, j = rr.start, rr.stop
+        t0, t1 = int(w.toff[ks[0]]), int(w.toff[ks[-1] + 1])
+        n = t1 - t0
+        o = rec_off[i]
+        sl = slice(o, o + n)
+        np.take(w.Wp, w.tri_g[t0:t1], axis=0, out=tri_vertices[sl], mode="clip")
+        cnt = np.asarray(counts[i:j])
+        tri_mesh[sl] = np.repeat(np.arange(i, j, dtype=np.int32), cnt)
+        starts = np.asarray(w.toff[ks]) - t0
+        tri_local[sl] = np.arange(n, dtype=np.int32) - np.repeat(starts.astype(np.int32), cnt)
+        tri_instance[sl] = 0
+        tri_material[sl] = w.tri_mat[t0:t1]
+    for i, src in enumerate(flat_src):
+        if src is not None:
+            continue
+        m = mesh_records[i]
+        t, k = m.n_triangles, len(m.instances)
+        o = rec_off[i]
+        # transform the points once per instance, then gather the corners into the flat array
+        Wp = np.matmul(m.points[None], m.instances[:, :3, :3]) + m.instances[:, None, 3, :3]   # (k, v, 3)
+        sl = slice(o, o + t * k)
+        out = tri_vertices[sl].reshape(k, t, 3, 3)
+        for jj in range(k):
+            np.take(Wp[jj], m.triangles, axis=0, out=out[jj], mode="clip")
+        tri_mesh[sl] = i
+        tri_local[sl] = np.tile(np.arange(t, dtype=np.int32), k)
+        tri_instance[sl] = np.repeat(np.arange(k, dtype=np.int32), t)
+        tri_material[sl] = np.tile(m.material, k)
+    return dict(tri_vertices=tri_vertices, tri_mesh=tri_mesh, tri_local=tri_local, tri_instance=tri_instance,
+                tri_material=tri_material)
+
+
+
+
 def _asset_path(stage, instance_path: str, proto_mesh_path: str, proto_root: str) -> str | None:
     """Path of a prototype mesh inside the asset its instance references (or payloads).
 
@@ -1518,7 +1677,7 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
     Raises StageOpenError, CompositionError, GeometryError, LightError, SchemaValueError.
     """
     import uberbake  # noqa: F401  (schema plugin registered before the stage is opened)
-    from pxr import Usd, UsdGeom
+    from pxr import Usd
 
     if isinstance(stage_or_path, Usd.Stage):
         stage = stage_or_path
@@ -1528,7 +1687,18 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
     stage_path = _layer_path(root_layer)
     time, time_value = _resolve_time(stage, time_code)
     rd = _Reader(stage, time, strict, progress)
-    report = progress or (lambda *a: None)
+    try:
+        return _read(stage, rd, stage_path, time_value)
+    finally:
+        rd.mesh_hash.close()            # the hash worker thread ends with the read, raised or not
+
+
+def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeScene:
+    from pxr import UsdGeom
+
+    root_layer = stage.GetRootLayer()
+    strict = rd.strict
+    report = rd.progress or (lambda *a: None)
 
     for err in stage.GetCompositionErrors():
         site = getattr(err, "rootSite", None)
@@ -1638,68 +1808,33 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
     # for large buffers) while the flat arrays and the lights are built; same byte stream
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
     up = str(UsdGeom.GetStageUpAxis(stage))
-    h = _Hasher()
-    h.add("uberbake-scene-v1", mpu, up, time_value)
-    hasher = _Background(_hash_meshes, h, mesh_records)
 
-    # 3. flat world-space triangle arrays
+    # 3. bounds (now) and the flat world-space triangle arrays (deferred: computed on first use)
     counts = [m.n_triangles * len(m.instances) for m in mesh_records]
     T = int(sum(counts))
-    tri_vertices = np.empty((T, 3, 3), dtype=np.float64)
-    tri_mesh = np.empty(T, dtype=np.int32)
-    tri_local = np.empty(T, dtype=np.int32)
-    tri_instance = np.empty(T, dtype=np.int32)
-    tri_material = np.empty(T, dtype=np.int32)
     mesh_bounds = [None] * len(mesh_records)
-    o = 0
-    i = 0
-    while i < len(mesh_records):
-        src = flat_src[i]
-        if src is not None:
-            # a run of single-placement meshes of one batch: their triangles are contiguous there
-            w, k0 = src
-            j = i + 1
-            while j < len(mesh_records) and flat_src[j] is not None and flat_src[j][0] is w:
-                j += 1
-            ks = [flat_src[r][1] for r in range(i, j)]
-            t0, t1 = int(w.toff[ks[0]]), int(w.toff[ks[-1] + 1])
-            n = t1 - t0
-            sl = slice(o, o + n)
-            np.take(w.Wp, w.tri_g[t0:t1], axis=0, out=tri_vertices[sl], mode="clip")
-            cnt = np.asarray(counts[i:j])
-            tri_mesh[sl] = np.repeat(np.arange(i, j, dtype=np.int32), cnt)
-            starts = np.asarray(w.toff[ks]) - t0
-            tri_local[sl] = np.arange(n, dtype=np.int32) - np.repeat(starts.astype(np.int32), cnt)
-            tri_instance[sl] = 0
-            tri_material[sl] = w.tri_mat[t0:t1]
-            for r, kk in zip(range(i, j), ks):
-                mesh_bounds[r] = (w.lo[kk].copy(), w.hi[kk].copy())
-            o += n
-            i = j
-            continue
-        m = mesh_records[i]
-        t, k = m.n_triangles, len(m.instances)
-        # transform the points once per instance, then gather the corners into the flat array
-        Wp = np.matmul(m.points[None], m.instances[:, :3, :3]) + m.instances[:, None, 3, :3]   # (k, v, 3)
-        sl = slice(o, o + t * k)
-        out = tri_vertices[sl].reshape(k, t, 3, 3)
-        for jj in range(k):
-            np.take(Wp[jj], m.triangles, axis=0, out=out[jj], mode="clip")
-        tri_mesh[sl] = i
-        tri_local[sl] = np.tile(np.arange(t, dtype=np.int32), k)
-        tri_instance[sl] = np.repeat(np.arange(k, dtype=np.int32), t)
-        tri_material[sl] = np.tile(m.material, k)
-        used = np.zeros(len(m.points), dtype=bool)
-        used[m.triangles.reshape(-1)] = True
-        wu = Wp[:, used].reshape(-1, 3)
-        mesh_bounds[i] = (wu.min(0), wu.max(0))
-        o += t * k
-        i += 1
+    lo_rows, hi_rows = [], []
+    for w, kk, rr in _runs(flat_src):
+        lo_rows.append(w.lo[kk])
+        hi_rows.append(w.hi[kk])
+        for r, k in zip(rr, kk):
+            mesh_bounds[r] = (w.lo[k], w.hi[k])
+    for i, src in enumerate(flat_src):
+        if src is None:
+            m = mesh_records[i]
+            used = np.zeros(len(m.points), dtype=bool)
+            used[m.triangles.reshape(-1)] = True
+            Wp = np.matmul(m.points[None], m.instances[:, :3, :3]) + m.instances[:, None, 3, :3]   # as _flat_arrays
+            wu = Wp[:, used].reshape(-1, 3)
+            mesh_bounds[i] = (wu.min(0), wu.max(0))
+            lo_rows.append(mesh_bounds[i][0][None])
+            hi_rows.append(mesh_bounds[i][1][None])
     if T:
-        bounds_min = np.min([b[0] for b in mesh_bounds], axis=0)
-        bounds_max = np.max([b[1] for b in mesh_bounds], axis=0)
+        bounds_min = np.concatenate(lo_rows).min(axis=0)
+        bounds_max = np.concatenate(hi_rows).max(axis=0)
     else:
         bounds_min, bounds_max = np.zeros(3), np.zeros(3)
+    flat = sc.Deferred(lambda: _flat_arrays(mesh_records, flat_src, counts), T)
 
     # 4. lights, light sets, doors, probe volumes, settings
     report("lights", 0, len(light_prims))
@@ -1723,7 +1858,8 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
     used = [lyr for lyr in stage.GetUsedLayers() if not lyr.anonymous]
     ids = [_layer_path(root_layer)] + sorted({_layer_path(lyr) for lyr in used} - {_layer_path(root_layer)})
 
-    hasher.join()
+    h = _Hasher()
+    h.add(HASH_VERSION, mpu, up, time_value, repr(rd.mesh_hash.meta), rd.mesh_hash.digests())
     for mt in rd.materials:
         tex = []
         for f in (mt.diffuse_texture, mt.emissive_texture):
@@ -1749,6 +1885,6 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
         stage_path=stage_path, layer_identifiers=tuple(ids), meters_per_unit=mpu, up_axis=up,
         time_code=time_value, meshes=tuple(mesh_records), materials=tuple(rd.materials), lights=lights,
         light_sets=light_sets, doors=doors, probe_volumes=probes, settings=settings,
-        tri_vertices=tri_vertices, tri_mesh=tri_mesh, tri_local=tri_local, tri_instance=tri_instance,
-        tri_material=tri_material, bounds_min=bounds_min, bounds_max=bounds_max,
+        tri_vertices=flat, tri_mesh=flat, tri_local=flat, tri_instance=flat,
+        tri_material=flat, bounds_min=bounds_min, bounds_max=bounds_max,
         diagnostics=tuple(rd.diagnostics), input_hash=h.hexdigest())
