@@ -185,6 +185,26 @@ def test_instances_read_once(new_stage):
     np.testing.assert_allclose(scene.tri_vertices[sel & (scene.tri_instance == 2)][0, 0], [6, 0, 0])
 
 
+def test_targets_inside_instances_select_those_instances(new_stage):
+    """A local volume targeting one instance of an instanced prop gets that instance's bounds;
+    a door leaf inside one instance warns (a leaf is a whole prototype mesh)."""
+    from uberbake.probes.local_grid import target_pairs
+    from uberbake.usd_io import authoring as ub
+
+    s = new_stage()
+    _instanced_stage(s, n=4)
+    ub.define_probe_volume(s, "/World/LG", "local", targets=["/World/Chair2"], spacing=0.25)
+    ub.define_door(s, "/World/Door", ["/World/Chair1/Seat"], (0, 0, 0), (1, 1, 1))
+    scene = read_stage(s)
+    (v,) = scene.probe_volumes
+    seat = [i for i, m in enumerate(scene.meshes) if m.path.endswith("Seat")][0]
+    assert seat in v.target_meshes and all(ii == (2,) for ii in v.target_instances)
+    np.testing.assert_allclose(v.bounds_min, [6, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(v.bounds_max[0], 7, atol=1e-12)
+    assert target_pairs(scene, v) == {(m, 2) for m in v.target_meshes}
+    assert any("1 of the 4 instances" in d.message for d in scene.diagnostics)
+
+
 def test_nested_instances(new_stage):
     s = new_stage()
     _instanced_stage(s, n=2)

@@ -395,6 +395,12 @@ def test_levelgen_local_grids_and_glg_spacing(tmp_path):
     assert len(local) == 2 and len(glob) == 1
     assert (glob[0].min_spacing, glob[0].max_spacing) == (0.75, 3.0)
     assert all(v.spacing == 0.5 for v in local)
+    # a volume targeting one room's Props selects that room's two instances of the prop prototype,
+    # and its bounds are theirs (not every instance's: the prototype is shared by both rooms)
+    for v in local:
+        assert v.target_meshes == (scene.meshes.index(props[0]),) and len(v.target_instances[0]) == 2
+        assert v.bounds_max[0] - v.bounds_min[0] < 6.5
+    assert local[0].bounds_max[0] < local[1].bounds_min[0] or local[1].bounds_max[0] < local[0].bounds_min[0]
     tracer = RayTracer(scene.tri_vertices)
     grids = build_local_grids(scene, scene.probe_volumes, tracer, rng=np.random.default_rng(0))
     n = sum(len(g.positions) for g in grids)

@@ -228,6 +228,9 @@ class ProbeVolume:
     bounds_max: np.ndarray
     world_from_volume: np.ndarray
     target_meshes: tuple = ()
+    # per target mesh, the tuple of its instance indices the targets select (an instance
+    # proxy inside one instance of an instanced prop selects that instance only); () = all
+    target_instances: tuple = ()
     spacing: float = 0.25
     resolution: tuple = (0, 0, 0)
     min_spacing: float = 0.5

@@ -40,7 +40,7 @@ from ..encode.sh import irradiance_at
 from .global_grid import push_out_of_geometry, sample_surface
 
 __all__ = ["LocalGrid", "build_local_grids", "build_local_grid", "fit_gradients", "DEFAULT_CELLS",
-           "local_grid_jobs", "estimate_local_probes", "MAX_LATTICE_SITES"]
+           "local_grid_jobs", "estimate_local_probes", "MAX_LATTICE_SITES", "target_pairs"]
 
 #: Dense lattice sites (the ``index`` array, int32) one local grid may span before it is refused.
 MAX_LATTICE_SITES = 64_000_000
@@ -314,6 +314,17 @@ def build_local_grids(scene, volumes, tracer, *, rng: np.random.Generator | None
     return grids
 
 
+def target_pairs(scene, volume) -> set:
+    """{(mesh, instance)} a volume's targets select (all instances of each target mesh
+    when ``target_instances`` is empty, as for hand-built scenes)."""
+    inst = tuple(volume.target_instances) or (None,) * len(volume.target_meshes)
+    out = set()
+    for m, ii in zip(volume.target_meshes, inst):
+        ii = range(len(scene.meshes[int(m)].instances)) if ii is None else ii
+        out.update((int(m), int(i)) for i in ii)
+    return out
+
+
 def local_grid_jobs(scene, volumes, *, default_spacing: float | None = None) -> list[dict]:
     """The grids `build_local_grids` will build, as dicts (tri (t, 3, 3), lo, hi, spacing,
     resolution, path, meshes), without building them. An untargeted 'local' volume of
@@ -329,8 +340,12 @@ def local_grid_jobs(scene, volumes, *, default_spacing: float | None = None) -> 
         lo, hi = np.asarray(v.bounds_min, float), np.asarray(v.bounds_max, float)
         res = tuple(int(r) for r in v.resolution)
         if v.target_meshes:
-            targeted.update(int(m) for m in v.target_meshes)
-            sel = np.isin(tri_mesh, np.asarray(v.target_meshes, np.int64))
+            pairs = target_pairs(scene, v)
+            targeted.update(pairs)
+            sel = np.zeros(tri_mesh.shape[0], dtype=bool)
+            for m in v.target_meshes:
+                ii = sorted(i for mm, i in pairs if mm == int(m))
+                sel |= (tri_mesh == int(m)) & np.isin(tri_inst, np.asarray(ii, np.int64))
             if sel.any():
                 tlo, thi = _tri_bounds(tv[sel])
                 lo, hi = np.minimum(lo, tlo), np.maximum(hi, thi)
@@ -345,9 +360,11 @@ def local_grid_jobs(scene, volumes, *, default_spacing: float | None = None) -> 
     boxes = [(np.asarray(v.bounds_min, float), np.asarray(v.bounds_max, float))
              for v in local if not v.target_meshes]
     for mi, mesh in enumerate(scene.meshes):
-        if mesh.receive != "localGrid" or mi in targeted:
+        if mesh.receive != "localGrid":
             continue
         for ii in range(len(mesh.instances)):
+            if (mi, ii) in targeted:
+                continue
             sel = (tri_mesh == mi) & (tri_inst == ii)
             if not sel.any():
                 continue

@@ -123,6 +123,16 @@ def _where(prim, attr=None, time=None) -> str:
     return _layer_path(prim.GetStage().GetRootLayer())
 
 
+def _instance_bounds(mesh, instances) -> tuple[np.ndarray, np.ndarray]:
+    """World AABB of the used points of ``mesh`` (MeshData) under the given instances."""
+    used = np.zeros(len(mesh.points), dtype=bool)
+    used[np.asarray(mesh.triangles).reshape(-1)] = True
+    A = np.asarray(mesh.instances)[list(instances)]
+    Wp = np.matmul(np.asarray(mesh.points)[used][None], A[:, :3, :3]) + A[:, None, 3, :3]
+    w = Wp.reshape(-1, 3)
+    return w.min(0), w.max(0)
+
+
 def _reroot(path: str, old_root: str, new_root: str) -> str:
     if path == old_root:
         return new_root
@@ -1435,11 +1445,23 @@ class _Reader:
         return tuple(out)
 
     def _meshes_under(self, targets, mesh_paths):
-        idx = []
+        return self._instances_under(targets, mesh_paths)[0]
+
+    @staticmethod
+    def _instances_under(targets, mesh_paths):
+        """(mesh indices, per mesh the tuple of its instance indices) at or under ``targets``.
+
+        mesh_paths[i] holds one path per instance of mesh i (the instance proxy's), so a
+        target inside one instance of an instanced prop selects that instance only."""
+        idx, inst = [], []
+        roots = [tg.rstrip("/") + "/" for tg in targets]
         for i, paths in enumerate(mesh_paths):
-            if any(p == tg or p.startswith(tg.rstrip("/") + "/") for p in paths for tg in targets):
+            hit = tuple(k for k, p in enumerate(paths)
+                        if any(p == tg or p.startswith(r) for tg, r in zip(targets, roots)))
+            if hit:
                 idx.append(i)
-        return tuple(idx)
+                inst.append(hit)
+        return tuple(idx), tuple(inst)
 
     def _box(self, prim, name_min, name_max, required=True):
         lo, hi = self.authored(prim, name_min), self.authored(prim, name_max)
@@ -1472,15 +1494,21 @@ class _Reader:
             thr = float(self.attr_or_fallback(prim, schema.DOOR_THRESHOLD))
             if not (math.isfinite(thr) and thr >= 0):
                 raise self.schema_error(prim, schema.DOOR_THRESHOLD, f"must be >= 0, got {thr}")
-            leaves = self._meshes_under(targets, mesh_paths)
+            leaves, leaf_inst = self._instances_under(targets, mesh_paths)
             if targets and not leaves:
                 self.warn(str(prim.GetPath()), f"{schema.DOOR_LEAF} targets no baked mesh")
+            for m, ii in zip(leaves, leaf_inst):
+                if len(ii) < len(mesh_paths[m]):
+                    self.warn(str(prim.GetPath()),
+                              f"{schema.DOOR_LEAF} selects {len(ii)} of the {len(mesh_paths[m])} instances of "
+                              f"{mesh_paths[m][0]}: a door leaf is a whole prototype mesh, so every instance is "
+                              f"treated as the leaf; make the leaf prim non-instanceable")
             out.append(sc.Door(path=str(prim.GetPath()), name=prim.GetName(), leaf_meshes=leaves,
                                opening_min=wlo, opening_max=whi, world_from_door=M, opening_local_min=lo,
                                opening_local_max=hi, default_opening=op, receiver_threshold=thr))
         return tuple(out)
 
-    def read_probe_volumes(self, prims, mesh_paths, mesh_bounds, scene_bounds):
+    def read_probe_volumes(self, prims, mesh_paths, mesh_bounds, scene_bounds, mesh_records=()):
         out = []
         for prim in prims:
             path = str(prim.GetPath())
@@ -1489,13 +1517,16 @@ class _Reader:
             if kind not in (schema.PROBE_LOCAL, schema.PROBE_GLOBAL):
                 raise self.schema_error(prim, schema.PROBE_KIND, f"must be 'local' or 'global', got {kind!r}")
             rel = prim.GetRelationship(schema.PROBE_TARGETS)
-            targets = self._meshes_under([str(p) for p in rel.GetForwardedTargets()] if rel else [], mesh_paths)
+            targets, target_inst = self._instances_under(
+                [str(p) for p in rel.GetForwardedTargets()] if rel else [], mesh_paths)
             box = self._box(prim, schema.PROBE_BOUNDS_MIN, schema.PROBE_BOUNDS_MAX, required=False)
             if box is not None:
                 wlo, whi = self._world_aabb(box[0], box[1], M)
             elif targets:
-                wlo = np.min([mesh_bounds[i][0] for i in targets], axis=0)
-                whi = np.max([mesh_bounds[i][1] for i in targets], axis=0)
+                tb = [mesh_bounds[i] if len(ii) == len(mesh_paths[i]) else _instance_bounds(mesh_records[i], ii)
+                      for i, ii in zip(targets, target_inst)]
+                wlo = np.min([b[0] for b in tb], axis=0)
+                whi = np.max([b[1] for b in tb], axis=0)
             elif kind == schema.PROBE_GLOBAL:
                 wlo, whi = scene_bounds
             else:
@@ -1515,7 +1546,8 @@ class _Reader:
             del path
             out.append(sc.ProbeVolume(path=str(prim.GetPath()), kind=kind, bounds_min=np.asarray(wlo, float),
                                       bounds_max=np.asarray(whi, float), world_from_volume=M,
-                                      target_meshes=targets, spacing=spacing, resolution=res,
+                                      target_meshes=targets, target_instances=target_inst,
+                                      spacing=spacing, resolution=res,
                                       min_spacing=mn, max_spacing=mx))
         return tuple(out)
 
@@ -1852,7 +1884,7 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
                                                 f"it is baked as static emission")
     doors = rd.read_doors(by_type[schema.DOOR], mesh_paths)
     probes = rd.read_probe_volumes(by_type[schema.PROBE_VOLUME], mesh_paths, mesh_bounds,
-                                   (bounds_min, bounds_max))
+                                   (bounds_min, bounds_max), mesh_records)
     settings = rd.read_settings(by_type[schema.BAKE_SETTINGS])
 
     used = [lyr for lyr in stage.GetUsedLayers() if not lyr.anonymous]
@@ -1877,7 +1909,8 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
         h.add(d.path, d.leaf_meshes, d.world_from_door, d.opening_local_min, d.opening_local_max,
               d.default_opening, d.receiver_threshold)
     for pv in probes:
-        h.add(pv.path, pv.kind, pv.bounds_min, pv.bounds_max, pv.target_meshes, pv.spacing, pv.resolution,
+        h.add(pv.path, pv.kind, pv.bounds_min, pv.bounds_max, pv.target_meshes, pv.target_instances,
+              pv.spacing, pv.resolution,
               pv.min_spacing, pv.max_spacing)
     h.add(repr(settings))
 
