@@ -41,9 +41,14 @@ def describe_bake(path: str) -> dict:
                 out["combinations"] = len(cs["uberbake:setOffsets"].default) - 1
                 continue
             a = child.attributes
-            out["sets"].append({"path": a["uberbake:source"].default, "kind": a["uberbake:kind"].default,
-                                "receivers": len(a["uberbake:receivers"].default),
-                                "droppedEnergy": float(a["uberbake:droppedEnergy"].default)})
+            row = {"path": a["uberbake:source"].default, "kind": a["uberbake:kind"].default,
+                   "receivers": len(a["uberbake:receivers"].default),
+                   "droppedEnergy": float(a["uberbake:droppedEnergy"].default)}
+            if a.get("uberbake:llg:receivers") is not None:
+                row["llgReceivers"] = len(a["uberbake:llg:receivers"].default)
+                row["glgReceivers"] = len(a["uberbake:glg:receivers"].default)
+                row["probeDroppedEnergy"] = float(a["uberbake:probes:droppedEnergy"].default)
+            out["sets"].append(row)
     return out
 
 
@@ -71,6 +76,9 @@ def format_bake(d: dict) -> str:
         lines.append(f"  {'combinations':<{w}}  {d.get('combinations', 0):,}")
         lines.append("  sets:")
         for x in d["sets"]:
+            probes = "" if "llgReceivers" not in x else (
+                f"; probes {x['llgReceivers']:,} LLG + {x['glgReceivers']:,} GLG, "
+                f"{x['probeDroppedEnergy'] * 100:.2f}% dropped")
             lines.append(f"    {x['kind']:<9} {x['path']}: {x['receivers']:,} receivers, "
-                         f"{x['droppedEnergy'] * 100:.2f}% energy dropped")
+                         f"{x['droppedEnergy'] * 100:.2f}% energy dropped{probes}")
     return "\n".join(lines)

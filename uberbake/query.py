@@ -113,6 +113,20 @@ class Bake:
                               [st.shape[:2] for st in self.page_stack], channel_order=self.channel_names)
         return [np.stack([pg[n] for n in self.channel_names], axis=-1) for pg in pages]
 
+    def probes_for(self, weights: dict | None = None, *, base_only: bool = False):
+        """The probe grids (a ProbeBake) for a state of the sets (see ``pages_for``): the
+        stored base probes plus each set's stored probe values times its weight."""
+        d = self.data
+        sets = d.sets
+        if d.probes is None or base_only or sets is None or \
+                not any(getattr(c, "probes", None) is not None for c in sets.contributions):
+            return d.probes
+        weights = weights or {}
+        check_weight_names(sets.contributions, weights, d.bake_path)
+        from uberbake.bake.probe_sets import combine_probes
+
+        return combine_probes(d.probes, sets.contributions, weights)
+
     def sample(self, points, normals, weights=None, *, base_only: bool = False) -> SampleResult:
         """Irradiance (n,3) at points (n,3) for normals (n,3), plus which storage answered.
 
@@ -144,7 +158,8 @@ class Bake:
         if rest.any() and d.probes is not None and not d.probes.empty:
             from uberbake.probes.query import sample_probes
 
-            out[rest], src[rest] = sample_probes(d.probes, points[rest], nq[rest])
+            out[rest], src[rest] = sample_probes(self.probes_for(weights, base_only=base_only), points[rest],
+                                                 nq[rest])
         out = np.where(np.isfinite(out), out, 0.0)
         return SampleResult(irradiance=out, source=src.astype(str))
 

@@ -59,6 +59,11 @@ class SetContribution:
         the texel normal equals E (docs/encoding.md), ready to add to the base SH.
     threshold_used : absolute luminance threshold applied.
     dropped_fraction : fraction of the set's (direct + 2 bounces) energy not stored.
+    probes : `uberbake.bake.probe_sets.ProbeSetValues` (its stored LLG/GLG probe
+        values) or None (the bake has no probes).
+    texel_L_out : (rows (m,) int64, values (m, 3) float64) the set's texel outgoing
+        radiance before the threshold (what lights the probes); transient: the
+        pipeline drops it once the probes are lit, and it is not written.
     """
 
     kind: str                   # 'lightSet' | 'door'
@@ -75,6 +80,8 @@ class SetContribution:
     rays: int = 0
     seconds: float = 0.0
     stats: dict = field(default_factory=dict)
+    probes: object = None
+    texel_L_out: tuple | None = None
 
     @property
     def n_receivers(self) -> int:
@@ -82,7 +89,7 @@ class SetContribution:
 
     @property
     def nbytes(self) -> int:
-        return int(self.receivers.nbytes + self.sh.nbytes)
+        return int(self.receivers.nbytes + self.sh.nbytes + (self.probes.nbytes if self.probes is not None else 0))
 
 
 def irradiance_bound(light, points: np.ndarray) -> np.ndarray:
@@ -365,7 +372,14 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int, light
         sh=sh_k.astype(np.float32), default_weight=np.asarray(ls.default_weight, np.float64),
         threshold_used=thr, dropped_fraction=dropped, n_candidates=int(cand.size),
         energy=float((E @ LUMA).sum()), rays=rays, seconds=time.perf_counter() - t0,
-        stats={"bounces": int(res_bounces)})
+        stats={"bounces": int(res_bounces)}, texel_L_out=_support(L_out))
+
+
+def _support(L_out: np.ndarray) -> tuple:
+    """(rows (m,) int64, values (m, 3) float64) of the non-zero rows of L_out (n, 3)."""
+    L_out = np.nan_to_num(np.asarray(L_out, np.float64))
+    rows = np.flatnonzero(np.any(L_out != 0, axis=1))
+    return rows.astype(np.int64), L_out[rows]
 
 
 def combine(base_sh: np.ndarray, contributions, weights: dict | None = None) -> np.ndarray:
@@ -415,8 +429,10 @@ def door_contribution(scene, door_index: int, door_base, settings) -> SetContrib
     sh = np.asarray(dc.sh, np.float64)[mask]
     sh = match_irradiance(sh, tex.normal[keep].astype(np.float64), E[mask]) if keep.size else sh
     rays = int(dc.stats.get("rays", 0))
+    rec_all = np.asarray(dc.receivers, np.int64)
+    L_door = np.asarray(tex.albedo, np.float64)[rec_all] / np.pi * E
     return SetContribution(
         kind="door", path=door.path, name=door.name, receivers=keep, E=E[mask], sh=sh.astype(np.float32),
         default_weight=np.full(3, float(door.default_opening)), threshold_used=thr, dropped_fraction=dropped,
         n_candidates=int(len(dc.receivers)), energy=float((E @ LUMA).sum()), rays=rays,
-        seconds=time.perf_counter() - t0, stats=dict(dc.stats))
+        seconds=time.perf_counter() - t0, stats=dict(dc.stats), texel_L_out=(rec_all, L_door))

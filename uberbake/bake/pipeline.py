@@ -253,7 +253,8 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
         probes = bake_probes(scene, settings, tracer=tracer, atlas=atlas, texels=texels, texel_L_out=res.L_out,
                              lights_base=baked, lights_runtime=runtime, sky=sky, store_sky=not dome_runtime,
                              rng=probe_rng, transport=transport, texel_direct_E=E_baked + E_rt,
-                             shadow_tracers=shadow_tracers, progress=progress)
+                             shadow_tracers=shadow_tracers, progress=progress,
+                             record_operator=bool(dynamic_sets or scene.doors))
         if probes.texel_bounces is not None:
             res = probes.texel_bounces
             sh_baked = sh_baked + probes.texel_sh_corr[:, :nc]
@@ -279,11 +280,29 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
                       base_lights=base_ids)
     contributions = []
     t_sets0 = time.perf_counter()
+    # probes as receivers of the sets and doors (uberbake/bake/probe_sets.py)
+    pctx = None
+    if probes is not None and not probes.empty and probes.positions is not None:
+        from uberbake.bake.probe_sets import ProbeSetContext
+
+        pctx = ProbeSetContext(probes=probes, tracer=tracer, shadow_tracers=shadow_tracers, settings=settings)
     for k, j in enumerate(dynamic_sets):
         progress("light sets", k, len(dynamic_sets))
         c = bake_light_set(scene, j, ctx, settings, seed_key=j, lights=set_lights[j])
         finite_or_raise(f"light set {c.path}", c.sh)
-        if c.n_receivers == 0 and scene.light_sets[j].lights:
+        if pctx is not None:
+            from uberbake.bake.probe_sets import light_set_probes
+
+            ls = scene.light_sets[j]
+            ids = [i for i in set_lights[j] if scene.lights[i].direct == "baked"]
+            c.probes = light_set_probes(scene, pctx, light_ids=ids, texel_L_out=c.texel_L_out,
+                                        threshold=ls.receiver_threshold, max_dropped=ls.max_dropped_energy,
+                                        rng=np.random.default_rng(np.random.SeedSequence(settings.seed,
+                                                                                         spawn_key=(13, j))))
+            _probe_stats(c)
+        c.texel_L_out = None
+        if c.n_receivers == 0 and scene.light_sets[j].lights and \
+                (c.probes is None or c.probes.n_llg + c.probes.n_glg == 0):
             warnings.append(Diagnostic("warning", c.path, "light set lights no receiver; stored empty"))
         contributions.append(c)
         rays += c.rays
@@ -302,6 +321,14 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
             progress("doors", k, len(scene.doors))
             c = door_contribution(scene, k, dbase, settings)
             finite_or_raise(f"door {c.path}", c.sh)
+            if pctx is not None:
+                from uberbake.bake.probe_sets import door_probes
+
+                c.probes = door_probes(scene, pctx, k, dbase, texel_L_out=c.texel_L_out,
+                                       rng=np.random.default_rng(np.random.SeedSequence(settings.seed,
+                                                                                        spawn_key=(17, k))))
+                _probe_stats(c)
+            c.texel_L_out = None
             contributions.append(c)
             rays += c.rays
         progress("doors", len(scene.doors), len(scene.doors))
@@ -322,6 +349,10 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     }
     if "relative_error_estimate" in error_summary:
         stats["relative_error_estimate"] = float(error_summary["relative_error_estimate"])
+    if pctx is not None:
+        stats["probe_set_receivers"] = {c.path: {"llg": c.probes.n_llg, "glg": c.probes.n_glg}
+                                        for c in contributions if c.probes is not None}
+        probes.operator = None          # only the sets and doors need it
     if probes is not None:
         stats["probes"] = probes.stats
         stats["llg_probes"] = int(sum(len(g.positions) for g, _, _ in probes.local))
@@ -333,6 +364,18 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
 
 
 MAX_DYNAMIC_SETS = 4096   # dynamic light sets + doors per bake (docs/lightsets.md)
+
+
+def _probe_stats(c) -> None:
+    """Record a contribution's stored probe receivers in its stats (and its probe rays)."""
+    pv = c.probes
+    finite_or_raise(f"probe values of {c.path}", pv.llg_sh)
+    finite_or_raise(f"probe values of {c.path}", pv.llg_grad)
+    finite_or_raise(f"probe values of {c.path}", pv.glg_sh)
+    c.stats.update(probe_receivers_llg=pv.n_llg, probe_receivers_glg=pv.n_glg,
+                   probe_threshold_used=pv.threshold_used, probe_dropped_fraction=pv.dropped_fraction,
+                   probe_rays=pv.rays)
+    c.rays += int(pv.rays)
 
 
 def _box_touches_geometry(scene, lo, hi) -> bool:

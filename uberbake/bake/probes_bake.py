@@ -92,6 +92,13 @@ class ProbeBake:
     texel_sh_corr : (n_texels, nc, 3) float64 the same as incident-radiance SH, or None.
     texel_bounces : BounceResult of the texel solve re-run with ``texel_E_corr`` as an
         extra source (its E_total and L_out replace the caller's), or None.
+    operator : `uberbake.bake.probe_sets.ProbeOperator` (texel outgoing radiance ->
+        probe SH through the gather rays), recorded with ``record_operator``; else None.
+    prop_records : with ``record_operator``: the gather rays whose front hit is a
+        ``localGrid`` prop (dict probe (k,), Yw (k, 4), points, normals, albedo (k, 3)),
+        so a set's probes can take the light its own probe field reflects off props.
+    positions : (P, 3) float64 every probe, local grids then global grids (flat order).
+    receiver_mesh : (P,) int64 mesh each probe serves for light links (-1 none).
     """
 
     local: list = field(default_factory=list)
@@ -101,6 +108,10 @@ class ProbeBake:
     texel_E_corr: np.ndarray | None = None
     texel_sh_corr: np.ndarray | None = None
     texel_bounces: object | None = None
+    operator: object | None = None
+    prop_records: dict | None = None
+    positions: np.ndarray | None = None
+    receiver_mesh: np.ndarray | None = None
 
     @property
     def empty(self) -> bool:
@@ -210,7 +221,9 @@ class ProbeRadiance:
             L[:-1] = np.asarray(texel_L_out, np.float64).reshape(-1, 3)
         self.texel_L = np.where(np.isfinite(L), L, 0.0)
 
-    def base(self, hits, dirs):
+    def base(self, hits, dirs, *, taps: list | None = None):
+        """See the class docstring. ``taps``: a list that receives (cols (r, 4) int32, w (r, 4)
+        float32), the rays' bilinear texel footprints (cols -1: no texel), when given."""
         tri = np.asarray(hits.tri, np.int64)
         hit = tri >= 0
         front = hit & (np.einsum("ij,ij->i", np.asarray(dirs, np.float64), hits.ng.astype(np.float64)) < 0)
@@ -220,6 +233,8 @@ class ProbeRadiance:
             cols, w, _ = self.lookup.footprint(np.where(front, tri, -1), hits.u, hits.v)
             c = np.where(cols >= 0, cols, self.lookup.n_texels)
             L += np.einsum("rk,rkc->rc", w.astype(np.float64), self.texel_L[c])
+            if taps is not None:
+                taps.append((cols, w))
         L_sky = np.zeros_like(L)
         if self.sky is not None:
             miss = np.flatnonzero(~hit)
@@ -263,11 +278,14 @@ def _sphere_dirs(n, N, root, b0):
     return out
 
 
-def _gather_probes(tracer, positions, N, root, radiance: ProbeRadiance, want_records: bool):
+def _gather_probes(tracer, positions, N, root, radiance: ProbeRadiance, want_records: bool,
+                   operator: list | None = None):
     """One gather over all probes: base radiance SH, sky SH, and (optionally) prop-hit records.
 
     Returns base (p, 4, 3), sky (p, 4, 3), records dict (probe (k,), Yw (k, 4),
     points (k, 3), normals (k, 3), albedo (k, 3)) or None, rays traced.
+    ``operator``: a list that receives, per chunk, (first ray id, cols (r, 4) int32,
+    w (r, 4) float32, Yw (r, 4)) for `uberbake.bake.probe_sets.ProbeOperator`.
     """
     p = positions.shape[0]
     base = np.zeros((p, 4, 3))
@@ -282,8 +300,11 @@ def _gather_probes(tracer, positions, N, root, radiance: ProbeRadiance, want_rec
         o = np.repeat(positions[s:e], N, axis=0)
         hits = tracer.intersect(o, d)
         rays += d.shape[0]
-        L, Ls, prop = radiance.base(hits, d)
+        taps = [] if operator is not None else None
+        L, Ls, prop = radiance.base(hits, d, taps=taps)
         Y = sh_basis(d, 1) * w                                             # (r, 4)
+        if taps:
+            operator.append((s * N, taps[0][0], taps[0][1], Y.astype(np.float32)))
         base[s:e] = np.einsum("rj,rc->rjc", Y, L).reshape(e - s, N, 4, 3).sum(1)
         if radiance.sky is not None:
             sky[s:e] = np.einsum("rj,rc->rjc", Y, Ls).reshape(e - s, N, 4, 3).sum(1)
@@ -420,7 +441,7 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
                 shadow_tracers=None, n_rays: int | None = None, corr_rays: int | None = None,
                 couple_iterations: int = 2, couple_tolerance: float = 1e-3,
                 omega_min: float = DEFAULT_OMEGA_MIN, max_probes: int | None = None,
-                progress=None) -> ProbeBake:
+                record_operator: bool = False, progress=None) -> ProbeBake:
     """Build and light the probe grids the scene asks for.
 
     Parameters
@@ -447,6 +468,9 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
     omega_min : solid angle (sr) below which a texel-prop pair is skipped.
     max_probes : probe budget (default `uberbake.probes.global_grid.MAX_PROBES`); bad volumes
         raise BakeInputError before anything is built (`check_probe_volumes`).
+    record_operator : keep the first gather's texel footprints as a
+        `uberbake.bake.probe_sets.ProbeOperator` (``ProbeBake.operator``) so dynamic
+        light sets and doors can light the probes (about 50 bytes per gather ray).
     progress : ``progress(stage, done, total)`` with stage "probes".
 
     Returns
@@ -530,11 +554,13 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
         return loc, glo
 
     state = dict(records=None, SH=None, sky=None)
+    op_chunks = [] if (record_operator and radiance.lookup is not None) else None
 
     def light():
         """Gather every probe with the current texel light; iterate the props to a fixed point."""
-        base, sky_sh, rec, r = _gather_probes(tracer, positions, N, root_gather, radiance,
-                                              state["records"] is None)
+        first = state["records"] is None
+        base, sky_sh, rec, r = _gather_probes(tracer, positions, N, root_gather, radiance, first,
+                                              op_chunks if first else None)
         stats["rays_gather"] += r
         if rec is not None:
             state["records"] = rec
@@ -554,8 +580,16 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
                 break
         state["SH"], state["sky"] = SH, sky_sh
 
-    result = ProbeBake(local=[], global_=[], global_info=global_info, stats=stats)
+    result = ProbeBake(local=[], global_=[], global_info=global_info, stats=stats,
+                       positions=positions, receiver_mesh=recv_mesh)
     light()
+    if op_chunks is not None:
+        from uberbake.bake.probe_sets import ProbeOperator
+
+        result.operator = ProbeOperator.from_chunks(op_chunks, n_probes=P, n_rays=N,
+                                                    n_texels=radiance.lookup.n_texels)
+        op_chunks.clear()
+        stats["operator_bytes"] = int(result.operator.nbytes)
     corr = None
     E_prev = None
     for rnd in range(int(couple_iterations) if couple else 0):
@@ -584,6 +618,8 @@ def bake_probes(scene, settings, *, tracer, atlas, texels, texel_L_out, lights_b
             if ch < couple_tolerance:
                 break
         E_prev = E_corr
+    if record_operator:
+        result.prop_records = state["records"]
     SH_full = state["SH"]
     sky_sh = state["sky"]
     stored = SH_full - D_rt - (0.0 if store_sky else sky_sh)

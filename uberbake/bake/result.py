@@ -53,8 +53,10 @@ class BakeReport:
             f"{', '.join(f'{e:.3g}' for e in self.per_bounce_energy)})",
         ]
         for c in self.contributions:
+            pv = getattr(c, "probes", None)
+            probes = "" if pv is None else f"; probes {pv.n_llg:,} LLG + {pv.n_glg:,} GLG stored"
             lines.append(f"  {c.kind:<10}  {c.path}: {c.n_receivers:,} receivers stored "
-                         f"({c.dropped_fraction * 100:.2f}% of its energy dropped), {c.seconds:.2f}s")
+                         f"({c.dropped_fraction * 100:.2f}% of its energy dropped){probes}, {c.seconds:.2f}s")
         if "relative_error_estimate" in self.stats:
             lines.append(f"  est. error  {self.stats['relative_error_estimate'] * 100:.2f}% nRMSE "
                          "(1 sigma, sampling noise only)")

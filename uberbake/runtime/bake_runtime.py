@@ -77,6 +77,21 @@ class BakeRuntime:
                                  initial_weights=self._defaults)
         self.ctx = self.combiner.ctx
         self.initial_report = self.combiner.update()
+        # probes are their own receiver families (docs/bake-layer.md, /ProbeSets): LLG rows are
+        # SH (coefficient, RGB) then gradients (coefficient, RGB, axis); GLG rows SH only
+        from uberbake.usd_io.read_bake import read_probe_combinations
+
+        self.probe_combiners = {}
+        for fam in ("llg", "glg"):
+            t = read_probe_combinations(path, fam)
+            if t is None or t.base.shape[0] == 0:
+                continue
+            colour = np.concatenate([np.tile(np.arange(3), 4), np.repeat(np.tile(np.arange(3), 4), 3)]) \
+                if fam == "llg" else np.tile(np.arange(3), 4)
+            pc = Combiner(t.base, t.combos, t.packed, len(self.sets), colour[:t.channels], ctx=self.ctx,
+                          local_size=local_size, page_bytes=page_bytes, initial_weights=self._defaults)
+            pc.update()
+            self.probe_combiners[fam] = pc
         self._pending = False
 
     # -- names and weights ----------------------------------------------------------------------
@@ -116,6 +131,8 @@ class BakeRuntime:
                                 "finite and >= 0", file=self.data.bake_path)
         before = self.combiner.weights[j].copy()
         self.combiner.set_weight(j, arr)
+        for pc in getattr(self, "probe_combiners", {}).values():
+            pc.set_weight(j, arr)
         self._pending |= not np.array_equal(before, self.combiner.weights[j])
 
     def set_weights(self, weights: dict | None, *, reset: bool = False) -> None:
@@ -146,7 +163,22 @@ class BakeRuntime:
         (``dispatched_combinations``: ids into ``combos.sets``); no change, no dispatch.
         """
         self._pending = False
+        for pc in self.probe_combiners.values():
+            pc.update()
         return self.combiner.update()
+
+    def probe_values(self, family: str) -> np.ndarray | None:
+        """Combined probe rows of ``family`` read back from the GPU, or None (no such probes).
+
+        'llg': (n_llg, 48) float32, SH (4 x RGB) then gradients (4 x RGB x xyz) per probe,
+        local grids in storage order; 'glg': (n_glg, 12) float32 SH. Reshape with
+        ``[:, :12].reshape(-1, 4, 3)`` / ``[:, 12:].reshape(-1, 4, 3, 3)``. Pending weight
+        changes are applied first.
+        """
+        if self._pending:
+            self.update()
+        pc = self.probe_combiners.get(family)
+        return None if pc is None else pc.read_output().reshape(pc.n_receivers, pc.n_channels)
 
     def texel_sh(self) -> np.ndarray:
         """(n_texels, n_coeffs, 3) float32 combined radiance SH per texel, read back from the GPU.
@@ -175,6 +207,9 @@ class BakeRuntime:
 
     def release(self) -> None:
         """Free the GL objects (and the context if this runtime created it)."""
+        for pc in getattr(self, "probe_combiners", {}).values():
+            pc.release()
+        self.probe_combiners = {}
         if getattr(self, "combiner", None) is not None:
             self.combiner.release()
             self.combiner = None

@@ -178,11 +178,28 @@ def _read_sets(path: str) -> SetsData:
             kind=str(get(child, "kind")), path=str(get(child, "source")), name=str(get(child, "name")),
             receivers=rec, E=np.zeros((0, 3)), sh=get(child, "values", np.float32).reshape(len(rec), nch // 3, 3),
             default_weight=np.asarray(get(child, "defaultWeight"), np.float64),
-            threshold_used=float(get(child, "thresholdUsed")), dropped_fraction=float(get(child, "droppedEnergy"))))
+            threshold_used=float(get(child, "thresholdUsed")), dropped_fraction=float(get(child, "droppedEnergy")),
+            probes=_read_probe_values(child, get, path)))
     contributions.sort(key=lambda c: c.path)
     return SetsData(base_sh=base, page=get(root, "texels:page", np.int32), x=get(root, "texels:x", np.int32),
                     y=get(root, "texels:y", np.int32), valid=get(root, "texels:valid", np.int32).astype(bool),
                     normal=get(root, "texels:normal", np.float32).reshape(-1, 3), contributions=contributions)
+
+
+def _read_probe_values(spec, get, path):
+    """A set's stored probe values (``uberbake:llg:*`` / ``glg:*`` on its prim), or None."""
+    from uberbake.bake.probe_sets import GLG_CHANNELS, LLG_CHANNELS, ProbeSetValues
+    from uberbake.usd_io import schema as S
+
+    if spec.attributes.get(S.NS + "llg:receivers") is None:
+        return None
+    lr, lv = get(spec, "llg:receivers", np.int64), get(spec, "llg:values", np.float32)
+    gr, gv = get(spec, "glg:receivers", np.int64), get(spec, "glg:values", np.float32)
+    if lv.size != lr.size * LLG_CHANNELS or gv.size != gr.size * GLG_CHANNELS:
+        raise StageOpenError("probe values of a light set do not match its probe receivers", file=path,
+                             prim=str(spec.path))
+    return ProbeSetValues.from_values(lr, lv, gr, gv, threshold_used=float(get(spec, "probes:thresholdUsed")),
+                                      dropped_fraction=float(get(spec, "probes:droppedEnergy")))
 
 
 def _asset_uv(assets_layer, mesh):
@@ -254,7 +271,6 @@ def read_combinations(path: str) -> StoredCombinations:
     """
     from pxr import Sdf
 
-    from uberbake.bake.combinations import Combinations
     from uberbake.usd_io import schema as S
 
     layer = Sdf.Layer.Find(path)
@@ -284,7 +300,15 @@ def read_combinations(path: str) -> StoredCombinations:
     if nch <= 0 or base.size % nch:
         raise bad(f"base:sh has {base.size} floats, not a multiple of {nch} channels")
     base = base.reshape(-1, nch)
-    n = base.shape[0]
+    sets = _stored_sets(root, get, bad)
+    return _check_tables(path, cs, get, bad, base, sets, nch)
+
+
+def _stored_sets(root, get, bad, receivers_attr: str = "receivers") -> list:
+    """StoredSet list by set id from ``/LightSets/Set_<id>``; receivers from ``receivers_attr``
+    (a set without that attribute, e.g. no probe values, has none)."""
+    from uberbake.usd_io import schema as S
+
     sets = []
     for child in root.nameChildren:
         if child.name == "Combinations":
@@ -295,10 +319,20 @@ def read_combinations(path: str) -> StoredCombinations:
             index=int(child.name[4:]), path=str(get(child, "source")), name=str(get(child, "name")),
             kind=str(get(child, "kind")),
             default_weight=np.asarray(get(child, "defaultWeight"), np.float64).reshape(-1)[:3] * np.ones(3),
-            receivers=get(child, "receivers", np.int64)))
+            receivers=(get(child, receivers_attr, np.int64) if receivers_attr == "receivers"
+                       or child.attributes.get(S.NS + receivers_attr) is not None
+                       else np.zeros(0, np.int64))))
     sets.sort(key=lambda s: s.index)
     if [s.index for s in sets] != list(range(len(sets))):
         raise bad(f"set ids {[s.index for s in sets]} are not 0..{len(sets) - 1}")
+    return sets
+
+
+def _check_tables(path, cs, get, bad, base, sets, nch) -> StoredCombinations:
+    """Rebuild and check one receiver family's combination tables on prim spec ``cs``."""
+    from uberbake.bake.combinations import Combinations
+
+    n = base.shape[0]
     n_sets = len(sets)
     flat = get(cs, "sets", np.int64)
     set_off = get(cs, "setOffsets", np.int64)
@@ -339,3 +373,47 @@ def read_combinations(path: str) -> StoredCombinations:
             raise bad(f"set {s.index} ({s.path}) lists receivers its combinations do not hold")
     return StoredCombinations(path=path, combos=combos, packed=values.reshape(-1, nch), sets=sets, base=base,
                               channels=nch)
+
+
+def read_probe_combinations(path: str, family: str) -> StoredCombinations | None:
+    """The probe receivers' tables of a light-set layer: ``family`` 'llg' or 'glg'.
+
+    ``/ProbeSets/LLG`` (48 channels per probe: SH then gradients) or ``/ProbeSets/GLG``
+    (12: SH), checked as `read_combinations` checks the texels' tables; each StoredSet's
+    receivers are its ``uberbake:<family>:receivers``. None when the layer stores no
+    probe contributions (a bake without probes).
+    """
+    from pxr import Sdf
+
+    from uberbake.usd_io import schema as S
+
+    if family not in ("llg", "glg"):
+        raise ValueError(f"family must be 'llg' or 'glg', got {family!r}")
+    layer = Sdf.Layer.Find(path)
+    if layer is not None:
+        layer.Reload(force=True)
+    else:
+        layer = Sdf.Layer.FindOrOpen(path) if os.path.exists(path) else None
+    if layer is None:
+        raise StageOpenError("cannot open the light-set layer of this bake", file=path)
+    root = layer.GetPrimAtPath("/LightSets")
+    cs = layer.GetPrimAtPath("/ProbeSets/" + family.upper())
+    if root is None or cs is None:
+        return None
+
+    def get(spec, name, dtype=None):
+        a = spec.attributes.get(S.NS + name)
+        if a is None:
+            raise StageOpenError(f"light-set layer lacks {S.NS + name}", file=path, prim=str(spec.path))
+        v = a.default
+        return np.asarray(v, dtype) if dtype is not None else v
+
+    def bad(msg):
+        return StageOpenError(f"inconsistent probe combination tables: {msg}", file=path, prim=str(cs.path))
+
+    nch = int(get(cs, "channels"))
+    base = get(cs, "base", np.float32)
+    if nch <= 0 or base.size % nch:
+        raise bad(f"base has {base.size} floats, not a multiple of {nch} channels")
+    sets = _stored_sets(root, get, bad, receivers_attr=family + ":receivers")
+    return _check_tables(path, cs, get, bad, base.reshape(-1, nch), sets, nch)

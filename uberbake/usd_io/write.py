@@ -238,6 +238,8 @@ def _stats(scene, result) -> dict:
         "secondsWithoutSets": float(st.get("seconds_base", 0.0)),
         "secondsWithSets": float(st.get("seconds_base", 0.0) + st.get("seconds_sets", 0.0)),
         "setReceivers": int(sum(c.n_receivers for c in contributions)),
+        "setProbeReceivers": {c.path: {"llg": int(c.probes.n_llg), "glg": int(c.probes.n_glg)}
+                              for c in contributions if getattr(c, "probes", None) is not None},
         "relativeErrorEstimate": float(st.get("relative_error_estimate", 0.0)),
         "bounceTailEstimate": float(st.get("error_estimate", {}).get("bounce_tail_estimate", 0.0)),
     }
@@ -284,6 +286,14 @@ def _write_sets(path: str, scene, result) -> None:
             _attr(spec, S.NS + "values", T.FloatArray, F(c.sh.astype(np.float32).ravel()))
             _attr(spec, S.NS + "thresholdUsed", T.Float, float(c.threshold_used))
             _attr(spec, S.NS + "droppedEnergy", T.Float, float(c.dropped_fraction))
+            pv = getattr(c, "probes", None)
+            if pv is not None:
+                _attr(spec, S.NS + "llg:receivers", T.IntArray, I(pv.llg_receivers.astype(np.int32)))
+                _attr(spec, S.NS + "llg:values", T.FloatArray, F(pv.llg_values().ravel()))
+                _attr(spec, S.NS + "glg:receivers", T.IntArray, I(pv.glg_receivers.astype(np.int32)))
+                _attr(spec, S.NS + "glg:values", T.FloatArray, F(pv.glg_values().ravel()))
+                _attr(spec, S.NS + "probes:thresholdUsed", T.Float, float(pv.threshold_used))
+                _attr(spec, S.NS + "probes:droppedEnergy", T.Float, float(pv.dropped_fraction))
         cs = Sdf.CreatePrimInLayer(layer, "/LightSets/Combinations")
         cs.specifier = Sdf.SpecifierDef
         cs.typeName = "Scope"
@@ -294,7 +304,46 @@ def _write_sets(path: str, scene, result) -> None:
         _attr(cs, S.NS + "receivers", T.IntArray, I(combos.receivers.astype(np.int32)))
         _attr(cs, S.NS + "offsets", T.Int64Array, I64(combos.offsets.astype(np.int64)))
         _attr(cs, S.NS + "values", T.FloatArray, F(np.ascontiguousarray(packed, np.float32).ravel()))
+        if result.get("probes") is not None and any(getattr(c, "probes", None) is not None for c in contributions):
+            _write_probe_tables(layer, result["probes"], contributions)
     _atomic_export(layer, path)
+
+
+def _write_probe_tables(layer, probe_bake, contributions) -> None:
+    """``/ProbeSets/LLG`` and ``/ProbeSets/GLG``: the probes' own receiver families, each with its
+    base rows and combination tables in the layout of ``/LightSets/Combinations`` (docs/bake-layer.md)."""
+    from pxr import Sdf, Vt
+
+    from uberbake.bake.combinations import cluster_receivers, masks_from_receivers, pack_values
+    from uberbake.bake.probe_sets import family_base_values
+    from uberbake.usd_io import schema as S
+
+    F, I, I64 = Vt.FloatArray.FromNumpy, Vt.IntArray.FromNumpy, Vt.Int64Array.FromNumpy
+    T = Sdf.ValueTypeNames
+    root = Sdf.CreatePrimInLayer(layer, "/ProbeSets")
+    root.specifier = Sdf.SpecifierDef
+    root.typeName = "Scope"
+    llg_base, glg_base = family_base_values(probe_bake)
+    empty = np.zeros(0, np.int64)
+    for fam, base in (("llg", llg_base), ("glg", glg_base)):
+        n, nch = base.shape
+        recv = [(getattr(c.probes, fam + "_receivers") if c.probes is not None else empty) for c in contributions]
+        vals = [(getattr(c.probes, fam + "_values")() if c.probes is not None else np.zeros((0, nch), np.float32))
+                for c in contributions]
+        combos = cluster_receivers(masks_from_receivers(recv, n), n_receivers=n)
+        packed = pack_values(combos, vals, recv) if combos.n_combinations else np.zeros((0, nch), np.float32)
+        cs = Sdf.CreatePrimInLayer(layer, "/ProbeSets/" + fam.upper())
+        cs.specifier = Sdf.SpecifierDef
+        cs.typeName = "Scope"
+        _attr(cs, S.NS + "channels", T.Int, int(nch))
+        _attr(cs, S.NS + "base", T.FloatArray, F(np.ascontiguousarray(base, np.float32).ravel()))
+        flat = np.array([j for t in combos.sets for j in t], np.int32)
+        set_off = np.concatenate([[0], np.cumsum([len(t) for t in combos.sets])]).astype(np.int64)
+        _attr(cs, S.NS + "sets", T.IntArray, I(flat))
+        _attr(cs, S.NS + "setOffsets", T.Int64Array, I64(set_off))
+        _attr(cs, S.NS + "receivers", T.IntArray, I(combos.receivers.astype(np.int32)))
+        _attr(cs, S.NS + "offsets", T.Int64Array, I64(combos.offsets.astype(np.int64)))
+        _attr(cs, S.NS + "values", T.FloatArray, F(np.ascontiguousarray(packed, np.float32).ravel()))
 
 
 def _attr(spec, name, type_name, value):

@@ -1,0 +1,451 @@
+"""Probes (LLG and GLG) as receivers of dynamic light sets and doors.
+
+A set's (or door's) contribution at the probes, in the convention of the base
+probes (`uberbake.bake.probes_bake`: radiance SH L1, ``(p, 4, 3)``):
+
+    S_probe = D_set + G @ L_out_set
+
+* ``G`` (`ProbeOperator`) is the base probe gather, recorded once: for each
+  gather ray of each probe, its bilinear texel footprint (the same taps the
+  base probes read ``texel_L_out`` through) and its SH weight ``Y(w) 4 pi / N``.
+  Light transport is linear, so every set reuses it, as the texels reuse the
+  transport operator. Applying it to a set whose outgoing light ``L_out_set``
+  lives on a few texels touches only the probes whose rays tap those texels
+  (the operator transposed finds them): the cost follows the set's region.
+* ``D_set`` is the set's direct light at the probes: `culling.direct_culled` with
+  zero normals (probe receivers), restricted to the set's *baked* lights; its
+  run-time lights reach the probes only through ``L_out_set`` (as in the base).
+  The cull (irradiance bound + visibility pre-pass) keeps the shadow rays in
+  the set's region.
+* Doors: ``D_door`` is the light reaching a probe through the opening:
+  directions sampled over the door's sampling box (`doors._sample_box`, whole
+  sphere: probes have no horizon), a ray counts when its closed-state hit is the
+  leaf and then carries what the OPEN tracer finds beyond (base ``L_out``,
+  emission, the stored sky), plus the base lights' open-minus-closed direct
+  light (`doors._lights_through`, identical streams). ``L_out_door`` is
+  ``albedo / pi * E_door`` over the door's texel receivers (before the texel
+  threshold). Only probes that see the box with solid angle
+  ``>= pi * 0.1 * receiverThreshold`` get direct rays (the texels' cull).
+
+Approximations (docs/probe-volumes.md): gather rays that hit ``localGrid``
+props bring the set no light (the props' share of a set is dropped: the set's
+texel solve ignores props too); a door's ``L_out`` lacks the first reflection
+of run-time lights' light through the opening (it is not in the stored E);
+door probes use the closed-door gather rays (probes see door-lit surfaces on
+their own side; light going back through the opening is dropped).
+
+Storage: probes whose value (the L0 luminance, as a sphere-mean irradiance) is
+below ``threshold`` x the set's brightest probe are dropped under the same rule
+and dropped-energy bound as texels (`lightsets.select_receivers`), over all
+probes of the bake together. LLG probes keep gradients fitted from the set's
+values (`local_grid.fit_gradients` is linear, so base + w S reconstructs the
+gradient of the combined field exactly where the set is stored).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["ProbeOperator", "ProbeSetContext", "ProbeSetValues", "light_set_probes", "door_probes",
+           "select_probe_receivers", "combine_probes", "family_base_values", "LLG_CHANNELS", "GLG_CHANNELS"]
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+#: floats per stored LLG probe: SH (4 x RGB) then gradients (4 x RGB x xyz); GLG: SH only.
+LLG_CHANNELS = 48
+GLG_CHANNELS = 12
+_CHUNK_RAYS = 1 << 18
+_L0_TO_E = np.sqrt(np.pi) / 2.0      # L00 coefficient -> irradiance of a uniform field of that mean
+
+
+@dataclass(eq=False)
+class ProbeOperator:
+    """Texel outgoing radiance -> probe radiance SH through the base probe gather rays.
+
+    B : scipy.sparse.csr_matrix (P * N, n_texels) float32, row = probe * N + ray,
+        the bilinear texel taps of each gather ray's front-face lightmapped hit.
+    Y : (P * N, 4) float32 SH weights Y_c(w) * 4 pi / N of each ray.
+    n_probes, n_rays, n_texels : P, N and the texel count.
+    """
+
+    B: object
+    Y: np.ndarray
+    n_probes: int
+    n_rays: int
+    n_texels: int
+    _BT: object = field(default=None, repr=False)
+
+    @classmethod
+    def from_chunks(cls, chunks, *, n_probes: int, n_rays: int, n_texels: int) -> "ProbeOperator":
+        """From `probes_bake._gather_probes` records: [(first ray, cols (r, 4) int32, w (r, 4), Yw (r, 4))]."""
+        import scipy.sparse as sp
+
+        R = int(n_probes) * int(n_rays)
+        Y = np.zeros((R, 4), np.float32)
+        rows, cols, vals = [], [], []
+        for r0, c, w, yw in chunks:
+            m = c.shape[0]
+            Y[r0:r0 + m] = yw
+            ok = (c >= 0) & (w > 0)
+            rr = np.broadcast_to((r0 + np.arange(m, dtype=np.int64))[:, None], c.shape)
+            rows.append(rr[ok])
+            cols.append(c[ok].astype(np.int64))
+            vals.append(w[ok].astype(np.float32))
+        cat = (lambda a, t: np.concatenate(a) if a else np.zeros(0, t))
+        B = sp.csr_matrix((cat(vals, np.float32), (cat(rows, np.int64), cat(cols, np.int64))),
+                          shape=(R, int(n_texels)), dtype=np.float32)
+        B.sum_duplicates()
+        return cls(B=B, Y=Y, n_probes=int(n_probes), n_rays=int(n_rays), n_texels=int(n_texels))
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.B.data.nbytes + self.B.indices.nbytes + self.B.indptr.nbytes + self.Y.nbytes)
+
+    def rows_seeing(self, texels: np.ndarray) -> np.ndarray:
+        """(k,) int64 sorted probes with at least one gather ray tapping one of ``texels`` (m,) int."""
+        texels = np.asarray(texels, np.int64)
+        if texels.size == 0 or self.B.nnz == 0:
+            return np.zeros(0, np.int64)
+        if self._BT is None:
+            self._BT = self.B.T.tocsr()
+        idx = self._BT[texels].indices
+        return np.unique(idx.astype(np.int64) // self.n_rays)
+
+    def apply(self, probes: np.ndarray, L_out: np.ndarray) -> np.ndarray:
+        """(k, 4, 3) float64 SH the probes ``probes`` (k,) receive from texel radiance L_out (n_texels, 3)."""
+        probes = np.asarray(probes, np.int64)
+        N = self.n_rays
+        L = np.ascontiguousarray(np.nan_to_num(np.asarray(L_out, np.float64)), np.float32)
+        out = np.zeros((probes.size, 4, 3))
+        step = max(1, _CHUNK_RAYS // N)
+        for a in range(0, probes.size, step):
+            p = probes[a:a + step]
+            rr = (p[:, None] * N + np.arange(N)[None, :]).ravel()
+            Lr = np.asarray(self.B[rr] @ L, np.float64).reshape(p.size, N, 3)
+            out[a:a + p.size] = np.einsum("knj,knc->kjc", self.Y[rr].reshape(p.size, N, 4).astype(np.float64), Lr)
+        return out
+
+    def gather(self, texels: np.ndarray, values: np.ndarray):
+        """Probes reached by outgoing radiance ``values`` (m, 3) on ``texels`` (m,): (probes (k,), sh (k, 4, 3))."""
+        texels = np.asarray(texels, np.int64)
+        probes = self.rows_seeing(texels)
+        if probes.size == 0:
+            return probes, np.zeros((0, 4, 3))
+        L = np.zeros((self.n_texels, 3))
+        L[texels] = values
+        return probes, self.apply(probes, L)
+
+
+@dataclass(eq=False)
+class ProbeSetContext:
+    """What probe contributions need from the base bake.
+
+    probes : ProbeBake with ``operator``, ``positions`` and ``receiver_mesh`` (record_operator=True).
+    tracer : RayTracer of the shadow casters (closed doors); shadow_tracers : per-light tracers.
+    settings : BakeSettings (light_samples, gather_samples).
+    """
+
+    probes: object
+    tracer: object
+    shadow_tracers: dict
+    settings: object
+
+    @property
+    def n_probes(self) -> int:
+        return int(self.probes.positions.shape[0])
+
+    @property
+    def local_offsets(self) -> np.ndarray:
+        """(n_local_grids + 1,) int64 flat-index offsets of the local grids (global grids follow)."""
+        return np.concatenate([[0], np.cumsum([g.n_probes for g, _, _ in self.probes.local])]).astype(np.int64)
+
+    @property
+    def n_local(self) -> int:
+        return int(self.local_offsets[-1])
+
+
+@dataclass
+class ProbeSetValues:
+    """One set's (or door's) stored probe contribution.
+
+    llg_receivers : (k,) int64 flat LLG probe indices (local grids in storage order), increasing.
+    llg_sh : (k, 4, 3) float32 radiance SH; llg_grad : (k, 4, 3, 3) float32 d/dx, d/dy, d/dz.
+    glg_receivers : (m,) int64 flat GLG probe indices; glg_sh : (m, 4, 3) float32.
+    threshold_used : absolute threshold on the probe value (sphere-mean irradiance luminance).
+    dropped_fraction : share of the set's probe value not stored.
+    n_candidates : probes with a non-zero value; rays : rays traced for it.
+    """
+
+    llg_receivers: np.ndarray
+    llg_sh: np.ndarray
+    llg_grad: np.ndarray
+    glg_receivers: np.ndarray
+    glg_sh: np.ndarray
+    threshold_used: float = 0.0
+    dropped_fraction: float = 0.0
+    n_candidates: int = 0
+    rays: int = 0
+
+    @classmethod
+    def empty(cls) -> "ProbeSetValues":
+        z = np.zeros(0, np.int64)
+        return cls(z, np.zeros((0, 4, 3), np.float32), np.zeros((0, 4, 3, 3), np.float32), z.copy(),
+                   np.zeros((0, 4, 3), np.float32))
+
+    @property
+    def n_llg(self) -> int:
+        return int(self.llg_receivers.shape[0])
+
+    @property
+    def n_glg(self) -> int:
+        return int(self.glg_receivers.shape[0])
+
+    def llg_values(self) -> np.ndarray:
+        """(k, 48) float32 rows as stored: SH (coefficient, RGB) then gradients (coefficient, RGB, axis)."""
+        return np.concatenate([self.llg_sh.reshape(-1, 12), self.llg_grad.reshape(-1, 36)], 1).astype(np.float32)
+
+    def glg_values(self) -> np.ndarray:
+        """(m, 12) float32 rows as stored: SH (coefficient, RGB)."""
+        return np.asarray(self.glg_sh, np.float32).reshape(-1, 12)
+
+    @classmethod
+    def from_values(cls, llg_receivers, llg_values, glg_receivers, glg_values, **kw) -> "ProbeSetValues":
+        lv = np.asarray(llg_values, np.float32).reshape(-1, LLG_CHANNELS)
+        return cls(np.asarray(llg_receivers, np.int64), lv[:, :12].reshape(-1, 4, 3).copy(),
+                   lv[:, 12:].reshape(-1, 4, 3, 3).copy(), np.asarray(glg_receivers, np.int64),
+                   np.asarray(glg_values, np.float32).reshape(-1, 4, 3).copy(), **kw)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.llg_receivers.nbytes + self.llg_sh.nbytes + self.llg_grad.nbytes
+                   + self.glg_receivers.nbytes + self.glg_sh.nbytes)
+
+
+def select_probe_receivers(ctx: ProbeSetContext, sh: np.ndarray, threshold: float, max_dropped: float,
+                           *, rays: int = 0) -> ProbeSetValues:
+    """Threshold a set's full probe SH ``sh`` (P, 4, 3) and split it into LLG / GLG storage."""
+    from uberbake.bake.lightsets import select_receivers
+    from uberbake.probes.local_grid import fit_gradients
+
+    sh = np.nan_to_num(np.asarray(sh, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    lum = np.maximum(sh[:, 0, :] @ LUMA, 0.0) * _L0_TO_E
+    mask, thr, dropped = select_receivers(lum, threshold, max_dropped)
+    keep = np.flatnonzero(mask)
+    offs = ctx.local_offsets
+    nl = int(offs[-1])
+    lk = keep[keep < nl]
+    gk = keep[keep >= nl]
+    grad = np.zeros((lk.size, 4, 3, 3))
+    for i, (g, _, _) in enumerate(ctx.probes.local):
+        a, b = int(offs[i]), int(offs[i + 1])
+        sel = np.flatnonzero((lk >= a) & (lk < b))
+        if sel.size:
+            grad[sel] = fit_gradients(g, sh[a:b])[lk[sel] - a]
+    grad = np.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
+    return ProbeSetValues(llg_receivers=lk.astype(np.int64), llg_sh=sh[lk].astype(np.float32),
+                          llg_grad=grad.astype(np.float32), glg_receivers=(gk - nl).astype(np.int64),
+                          glg_sh=sh[gk].astype(np.float32), threshold_used=float(thr),
+                          dropped_fraction=float(dropped), n_candidates=int(np.count_nonzero(lum > 0)),
+                          rays=int(rays))
+
+
+def _bounce(ctx, sh, texel_L_out):
+    if texel_L_out is None or ctx.probes.operator is None:
+        return
+    rows, vals = texel_L_out
+    rows = np.asarray(rows, np.int64)
+    vals = np.asarray(vals, np.float64).reshape(-1, 3)
+    live = np.any(vals != 0, axis=1)
+    probes, add = ctx.probes.operator.gather(rows[live], vals[live])
+    if probes.size:
+        sh[probes] += add
+
+
+def _prop_reflection(ctx, sh):
+    """Iterate sh (P, 4, 3) in place to its fixed point with the light the set's own probe field
+    reflects off ``localGrid`` props (the rays recorded in ``ProbeBake.prop_records``), as the
+    base probes do. Returns inner iterations."""
+    from uberbake.bake.probes_bake import _INNER_MAX, _INNER_TOL, _accumulate, _Field
+    from uberbake.probes.local_grid import fit_gradients
+
+    rec = ctx.probes.prop_records
+    if rec is None or rec["probe"].size == 0 or not ctx.probes.local or not np.any(sh):
+        return 0
+    offs = ctx.local_offsets
+    nl = int(offs[-1])
+    gl_offs = nl + np.concatenate([[0], np.cumsum([g.n_probes for g, _ in ctx.probes.global_])]).astype(np.int64)
+    bounds = [(gi.bounds_min, gi.bounds_max) for gi in ctx.probes.global_info]
+    src = sh.copy()
+    cur = sh.copy()
+    it = 0
+    for it in range(1, _INNER_MAX + 1):
+        loc = [(g, cur[offs[i]:offs[i + 1]], fit_gradients(g, cur[offs[i]:offs[i + 1]]))
+               for i, (g, _, _) in enumerate(ctx.probes.local)]
+        glo = [(g, cur[gl_offs[j]:gl_offs[j + 1]]) for j, (g, _) in enumerate(ctx.probes.global_)]
+        Lp = _Field(loc, glo, bounds).outgoing(rec["points"], rec["normals"], rec["albedo"])
+        new = src + _accumulate(rec["probe"], rec["Yw"], Lp, sh.shape[0])
+        change = float(np.abs(new - cur).sum()) / max(float(np.abs(new).sum()), 1e-300)
+        cur = new
+        if change < _INNER_TOL:
+            break
+    sh[:] = cur
+    return it
+
+
+def light_set_probes(scene, ctx: ProbeSetContext, *, light_ids, texel_L_out, threshold: float,
+                     max_dropped: float, rng: np.random.Generator) -> ProbeSetValues:
+    """A dynamic light set's probe contribution (module docstring).
+
+    light_ids : the set's baked, non-dome lights (direct light stored at the probes).
+    texel_L_out : (rows (m,) int, values (m, 3) float) the set's texel outgoing radiance
+        (all bounces, run-time lights' reflection included), or None.
+    threshold, max_dropped : the set's receiverThreshold and maxDroppedEnergy.
+    rng : np.random.Generator of the probes' shadow rays.
+    """
+    from uberbake.bake.culling import direct_culled
+
+    pb = ctx.probes
+    P = ctx.n_probes
+    sh = np.zeros((P, 4, 3))
+    rays = 0
+    ids = [i for i in light_ids if scene.lights[i].kind != "dome"]
+    if ids and P:
+        pos = np.asarray(pb.positions, np.float64)
+        _, dsh, rays, _, _ = direct_culled(scene.lights, ids, ctx.tracer, pos, np.zeros_like(pos),
+                                           pb.receiver_mesh, n_samples=ctx.settings.light_samples, rng=rng,
+                                           shadow_tracers=ctx.shadow_tracers, sh_order=1)
+        sh += dsh[:, :4]
+    _bounce(ctx, sh, texel_L_out)
+    _prop_reflection(ctx, sh)
+    return select_probe_receivers(ctx, sh, threshold, max_dropped, rays=rays)
+
+
+def _door_direct(ds, door_base, points, faces, lo, hi, k, rng):
+    """(n, 4, 3) SH at probe points (n, 3) of what lies beyond the opening (whole sphere), rays."""
+    from uberbake.bake.doors import _box_solid_angles, _sample_box
+    from uberbake.encode.sh import sh_basis
+
+    n = points.shape[0]
+    out = np.zeros((n, 4, 3))
+    rays = 0
+    step = max(1, _CHUNK_RAYS // k)
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        p = points[a:b]
+        om = _box_solid_angles(p, faces, lo, hi)
+        wi, pdf = _sample_box(p, om, faces, k, rng)
+        ri, si = np.nonzero(pdf > 0)
+        if ri.size == 0:
+            continue
+        org = p[ri]
+        d = wi[ri, si]
+        hc = ds.closed.intersect(org, d)
+        rays += ri.size
+        through = ds.leaf_tri[np.where(hc.tri >= 0, hc.tri, ds.T)]
+        j = np.flatnonzero(through)
+        if j.size == 0:
+            continue
+        ho = ds.open.intersect(org[j], d[j])
+        rays += j.size
+        surf, skyv, _, _, _ = ds.texel_value(ho, d[j], door_base.base_L_out, emission=True, sky=True)
+        L = surf + (skyv if door_base.sky_stored else 0.0)
+        wgt = 1.0 / (pdf[ri[j], si[j]] * k)
+        Y = sh_basis(d[j], 1) * wgt[:, None]
+        loc = ri[j]
+        for ch in range(3):
+            for q in range(4):
+                out[a:b, q, ch] += np.bincount(loc, Y[:, q] * L[:, ch], minlength=b - a)
+    return out, rays
+
+
+def door_probes(scene, ctx: ProbeSetContext, door_index: int, door_base, *, texel_L_out,
+                rng: np.random.Generator, n_direct: int | None = None) -> ProbeSetValues:
+    """A door's probe contribution (module docstring).
+
+    door_base : doors.DoorBase of the pipeline; texel_L_out : (rows, values) the door's texel
+    outgoing radiance (``albedo / pi * E_door`` over its receivers) or None.
+    n_direct : rays toward the opening per probe (default settings.gather_samples).
+    """
+    from uberbake.bake.doors import _box_faces, _box_solid_angles, _lights_through, _Scene, door_sampling_box
+    from uberbake.bake.lightsets import DOOR_MAX_DROPPED
+
+    door = scene.doors[door_index]
+    pb = ctx.probes
+    P = ctx.n_probes
+    sh = np.zeros((P, 4, 3))
+    rays = 0
+    if P:
+        pos = np.asarray(pb.positions, np.float64)
+        lo, hi = door_sampling_box(scene, door)
+        faces = _box_faces(lo, hi)
+        om = _box_solid_angles(pos, faces, lo, hi).sum(1)
+        recv = np.flatnonzero(om >= np.pi * 0.1 * float(door.receiver_threshold))
+        if recv.size:
+            ds = _Scene(scene, door, door_base, None)
+            k = int(n_direct or ctx.settings.gather_samples)
+            seed_direct, seed_lights = (int(v) for v in rng.integers(0, 2**62, 2))
+            add, r = _door_direct(ds, door_base, pos[recv], faces, lo, hi, k, np.random.default_rng(seed_direct))
+            sh[recv] += add
+            rays += r
+            z = np.zeros((recv.size, 3))
+            _, lsh, r = _lights_through(scene, ds, door_base, list(door_base.light_ids), pos[recv], z, z,
+                                        np.asarray(pb.receiver_mesh)[recv], int(ctx.settings.light_samples),
+                                        seed_lights, 1)
+            sh[recv] += lsh[:, :4]
+            rays += r
+    _bounce(ctx, sh, texel_L_out)
+    _prop_reflection(ctx, sh)
+    return select_probe_receivers(ctx, sh, float(door.receiver_threshold), DOOR_MAX_DROPPED, rays=rays)
+
+
+def family_base_values(probe_bake) -> tuple[np.ndarray, np.ndarray]:
+    """Base probe rows as stored in the probe-set tables: LLG (n_llg, 48), GLG (n_glg, 12) float32."""
+    loc = [np.concatenate([np.asarray(sh, np.float32).reshape(-1, 12), np.asarray(gr, np.float32).reshape(-1, 36)], 1)
+           for _, sh, gr in probe_bake.local]
+    glo = [np.asarray(sh, np.float32).reshape(-1, 12) for _, sh in probe_bake.global_]
+    llg = np.concatenate(loc) if loc else np.zeros((0, LLG_CHANNELS), np.float32)
+    glg = np.concatenate(glo) if glo else np.zeros((0, GLG_CHANNELS), np.float32)
+    return llg, glg
+
+
+def combine_probes(probe_bake, contributions, weights: dict | None = None):
+    """numpy reference of the probes' run-time state: base + sum_j w_j S_j per probe.
+
+    probe_bake : ProbeBake (base, as baked or read back); contributions : SetContribution
+    list whose ``probes`` (ProbeSetValues or None) hold the stored probe values; weights :
+    name or path -> (3,) RGB (missing: default weight, as `lightsets.combine`).
+    Returns a new ProbeBake (same grids) with combined SH and gradients.
+    """
+    from uberbake.bake.lightsets import resolve_weight
+    from uberbake.bake.probes_bake import ProbeBake
+
+    loc_sh = [np.array(sh, np.float64) for _, sh, _ in probe_bake.local]
+    loc_gr = [np.array(gr, np.float64) for _, _, gr in probe_bake.local]
+    glo_sh = [np.array(sh, np.float64) for _, sh in probe_bake.global_]
+    lo_off = np.concatenate([[0], np.cumsum([s.shape[0] for s in loc_sh])]).astype(np.int64)
+    go_off = np.concatenate([[0], np.cumsum([s.shape[0] for s in glo_sh])]).astype(np.int64)
+    for c in contributions:
+        pv = getattr(c, "probes", None)
+        if pv is None or (pv.n_llg == 0 and pv.n_glg == 0):
+            continue
+        w = resolve_weight(c, weights)
+        if not np.any(w):
+            continue
+        for recv, vals, grads, off, sh_list, gr_list in (
+                (pv.llg_receivers, pv.llg_sh, pv.llg_grad, lo_off, loc_sh, loc_gr),
+                (pv.glg_receivers, pv.glg_sh, None, go_off, glo_sh, None)):
+            if recv.size == 0:
+                continue
+            if recv.min() < 0 or recv.max() >= off[-1]:
+                raise ValueError(f"probe receivers of {c.path} out of range (0..{int(off[-1]) - 1})")
+            grid = np.searchsorted(off, recv, side="right") - 1
+            for gi in np.unique(grid):
+                m = grid == gi
+                li = recv[m] - off[gi]
+                sh_list[gi][li] += vals[m].astype(np.float64) * w[None, None, :]
+                if grads is not None:
+                    gr_list[gi][li] += grads[m].astype(np.float64) * w[None, None, :, None]
+    out = ProbeBake(local=[(g, s, gr) for (g, _, _), s, gr in zip(probe_bake.local, loc_sh, loc_gr)],
+                    global_=[(g, s) for (g, _), s in zip(probe_bake.global_, glo_sh)],
+                    global_info=list(probe_bake.global_info), stats=dict(probe_bake.stats))
+    return out
