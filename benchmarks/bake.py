@@ -5,16 +5,21 @@ a fresh subprocess runs ``bake_stage`` and reports:
 
 * texels, rays traced (gather + shadow; the rasteriser's placement rays are listed apart);
 * the bake's own ray throughput against raw Embree on the same scene and the same rays:
-  every ``RayTracer.intersect`` / ``occluded`` call of the bake is **replayed at once**
-  through the same tracer (its BVH already built, the arrays already in cache, so the
-  raw figure is if anything flattering to Embree). Definitions:
+  every ``RayTracer.intersect`` / ``occluded`` call of the bake is **replayed** through
+  the same tracer, on one thread, with the same float32 rays (its BVH already built, so the
+  raw figure is if anything flattering to Embree). Calls inside the ray kernels are
+  recorded to a spill file and replayed after the kernel returns (the kernels trace on
+  several threads, so an inline replay would overlap their work); calls outside them are
+  replayed at once and subtracted from their stage. Definitions:
 
-    bake ray time = wall time of the ray stages (``transport``: gather sampling, trace,
-                    hit -> texel mapping, emission/sky terms, operator assembly;
-                    ``direct`` and ``light sets``: light sampling, shadow rays and
-                    accumulation), minus the replay time spent inside them;
-    raw time      = time of the replayed intersect/occluded calls of those stages;
+    bake ray time = wall time of the ray kernels ``transport.build_transport`` (gather
+                    sampling, trace, hit -> texel mapping, emission/sky terms, operator
+                    assembly) and ``direct.direct_light`` (light sampling, shadow rays,
+                    accumulation), on ``raytrace.ray_threads()`` threads, spill writes
+                    included;
+    raw time      = time of the replayed intersect/occluded calls of those kernels;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
+  ``UBERBAKE_THREADS=1`` gives the single-thread ratio.
 
   Bounces, encode, write, rasterise are not ray stages. Embree builds a BVH on its
   first query; the benchmark's tracer warms it in its constructor (counted under
@@ -83,39 +88,81 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
         raw[stage] = raw.get(stage, 0.0) + state["raw"]
         state.update(t=now, rays=0, raw=0.0)
 
-    class ReplayTracer(rt.RayTracer):
-        """A RayTracer that replays every query once more, timed, as the raw baseline."""
+    import threading
+
+    # The raw baseline. A query made inside a ray kernel is recorded (its float32 rays, the
+    # exact values Embree gets, appended to a spill file: page cache, not RSS) and replayed
+    # once the kernel has returned, timed, outside the kernel's wall time. The kernels trace
+    # on several threads, so a replay inside them would overlap the bake's own work and
+    # could not be subtracted. Writing the spill file is charged to the bake. Queries outside
+    # the kernels (placement rays, probes, ...) are replayed at once and subtracted.
+    spill = tempfile.TemporaryFile(prefix="ubbench_rays_")
+    spill_lock = threading.Lock()
+    records: list = []                     # (tracer, query, n, has_tfar)
+
+    Base = rt.RayTracer
+
+    class ReplayTracer(Base):
+        """A RayTracer whose every query is replayed once more, timed, as the raw baseline."""
 
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
             if self.n_triangles:          # Embree builds its BVH lazily: build it here
-                import numpy as np
                 o = np.zeros((1, 3), np.float32)
                 d = np.array([[0.0, 0.0, 1.0]], np.float32)
-                super().intersect(o, d)
-                super().occluded(o, d)
+                Base.intersect(self, o, d)
+                Base.occluded(self, o, d)
                 self.rays_traced = 0
 
-        def _replay(self, fn, o, d, tfar):
-            out = fn(o, d, tfar)
+        def _query(self, name, o, d, tfar):
+            fn = getattr(Base, name)
+            out = fn(self, o, d, tfar)
             n = int(len(o))
+            if n == 0:
+                return out
+            if kern["depth"]:
+                arrs = [np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)]
+                if tfar is not None:
+                    arrs.append(np.ascontiguousarray(np.broadcast_to(np.asarray(tfar, np.float32), (n,))))
+                with spill_lock:
+                    for a_ in arrs:
+                        a_.tofile(spill)
+                    records.append((self, name, n, tfar is not None, kern["name"]))
+                return out
             t = time.perf_counter()
-            fn(o, d, tfar)
+            fn(self, o, d, tfar)
             dt = time.perf_counter() - t
-            self.rays_traced -= n
+            self._count(-n)
             state["rays"] += n
             state["raw"] += dt
-            if kern["depth"]:
-                k = kern["name"]
-                kern["rays"][k] = kern["rays"].get(k, 0) + n
-                kern["raw"][k] = kern["raw"].get(k, 0.0) + dt
             return out
 
         def intersect(self, o, d, tfar=None):
-            return self._replay(super().intersect, o, d, tfar)
+            return self._query("intersect", o, d, tfar)
 
         def occluded(self, o, d, tfar=None):
-            return self._replay(super().occluded, o, d, tfar)
+            return self._query("occluded", o, d, tfar)
+
+    def replay_recorded():
+        """Replay (timed) the queries the kernel just made, then empty the spill file."""
+        spill.flush()
+        spill.seek(0)
+        for tr, name, n, has_tfar, key in records:
+            o = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
+            d = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
+            far = np.fromfile(spill, np.float32, n) if has_tfar else None
+            fn = getattr(Base, name)
+            t = time.perf_counter()
+            fn(tr, o, d, far)
+            dt = time.perf_counter() - t
+            tr._count(-n)
+            state["rays"] += n
+            state["raw"] += dt
+            kern["rays"][key] = kern["rays"].get(key, 0) + n
+            kern["raw"][key] = kern["raw"].get(key, 0.0) + dt
+        records.clear()
+        spill.seek(0)
+        spill.truncate()
 
     rt.RayTracer = ReplayTracer
 
@@ -136,6 +183,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
             finally:
                 kern["wall"][key] = kern["wall"].get(key, 0.0) + time.perf_counter() - t
                 kern["depth"] = 0
+                replay_recorded()
         setattr(mod, fname, wrapper)
 
     timed(transport, "build_transport", "gather")
@@ -172,7 +220,8 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
         res["tracemalloc_peak"] = int(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
     res["kernel"] = {k: dict(rays=kern["rays"].get(k, 0), raw_s=kern["raw"].get(k, 0.0),
-                             bake_s=kern["wall"][k] - kern["raw"].get(k, 0.0)) for k in kern["wall"]}
+                             bake_s=kern["wall"][k]) for k in kern["wall"]}
+    res["threads"] = rt.ray_threads()
     res["stage_s"] = {k: v - raw.get(k, 0.0) for k, v in wall.items() if k != "other"}
     res["other_s"] = wall.get("other", 0.0) - raw.get("other", 0.0)
     return res

@@ -254,6 +254,93 @@ def test_determinism_and_chunk_independence():
         a.emission_E.nbytes * 2 + a.emission_SH.nbytes * 2
 
 
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threads_give_identical_bits(threads):
+    """Chunks traced on several threads (small chunks: many jobs in flight) = one thread."""
+    scene, atlas, texels = make_box(6, missing=(CEILING,))     # open: some rays see the sky
+    sky = lambda d: np.stack([0.2 + 0.1 * d[:, 2], np.full(d.shape[0], 0.3), 0.1 + 0.0 * d[:, 0]], -1)
+    a = bake(scene, atlas, texels, 32, seed=3, chunk_receivers=256, threads=1, sky=sky)
+    b = bake(scene, atlas, texels, 32, seed=3, chunk_receivers=256, threads=threads, sky=sky)
+    np.testing.assert_array_equal(a.B.data, b.B.data)
+    np.testing.assert_array_equal(a.B.indices, b.B.indices)
+    np.testing.assert_array_equal(a.ray_w, b.ray_w)
+    for name in ("emission_E", "emission_SH", "sky_E", "sky_SH", "emission_contrast", "sky_contrast"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    for key in ("traced", "hits", "escaped", "back_face", "unmapped", "rescued", "lost", "below_horizon"):
+        assert a.stats[key] == b.stats[key], key
+    assert a.stats["traced"] == texels.n * 32 and a.stats["escaped"] > 0 and (a.sky_E > 0).any()
+
+
+def test_direct_light_threads_give_identical_bits():
+    """direct_light: uniforms drawn and sums taken in job order, so threads change no bit."""
+    from uberbake.bake.direct import direct_light
+    from uberbake.scene import Light
+
+    scene, atlas, texels = make_box(6, emissive=0.0)
+    tracer = RayTracer(scene.tri_vertices, diagonal=scene.diagonal)
+
+    def lt(kind, t, **kw):
+        m = np.eye(4)
+        m[3, :3] = t
+        return Light(path=f"/{kind}", kind=kind, world_from_light=m, radiance=np.full(3, 2.0), **kw)
+
+    lights = [lt("sphere", (0.5, 0.5, 0.8), radius=0.1), lt("rect", (0.5, 0.5, 0.95), width=0.3, height=0.2),
+              lt("cylinder", (0.3, 0.6, 0.5), radius=0.05, length=0.3), lt("disk", (0.6, 0.4, 0.9), radius=0.1)]
+    args = (lights, [0, 1, 2, 3], tracer, texels.position, texels.normal, np.zeros(texels.n, int))
+    kw = dict(n_samples=16, sh_order=2, geo_normals=texels.geo_normal, chunk_rays=16 * 37)
+    a = direct_light(*args, rng=np.random.default_rng(5), threads=1, **kw)
+    b = direct_light(*args, rng=np.random.default_rng(5), threads=2, **kw)
+    c = direct_light(*args, rng=np.random.default_rng(5), threads=1, n_samples=16, sh_order=2,
+                     geo_normals=texels.geo_normal)          # default chunks: same stream
+    for x, y in ((a, b), (a, c)):
+        np.testing.assert_array_equal(x.E, y.E)
+        np.testing.assert_array_equal(x.sh, y.sh)
+        np.testing.assert_array_equal(x.E_var, y.E_var)
+        assert x.rays == y.rays
+    assert a.rays > 0 and (a.E > 0).any()
+
+
+def test_ordered_map_order_errors_and_counts():
+    import threading
+
+    from uberbake.raytrace import ordered_map
+
+    drawn = []
+
+    def jobs():
+        for i in range(40):
+            drawn.append(threading.current_thread().name)   # jobs are consumed by the caller
+            yield i
+
+    def work(i):
+        time.sleep(0.002 * ((i * 7) % 5))                   # finish out of order
+        return i * i
+    assert list(ordered_map(work, jobs(), 3)) == [i * i for i in range(40)]
+    assert set(drawn) == {threading.current_thread().name}
+
+    def bad(i):
+        if i == 5:
+            raise KeyError("job 5")
+        return i
+    got = []
+    with pytest.raises(KeyError):
+        for r in ordered_map(bad, range(20), 2):
+            got.append(r)
+    assert got == [0, 1, 2, 3, 4]
+
+    # one tracer queried from several threads: every ray counted once, hits as serial
+    scene, _, _ = make_box(4)
+    tr = RayTracer(scene.tri_vertices)
+    rng = np.random.default_rng(0)
+    o = np.full((20000, 3), 0.5)
+    d = rng.normal(size=(20000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    parts = list(ordered_map(lambda s: tr.intersect(o[s:s + 1000], d[s:s + 1000]).tri, range(0, 20000, 1000), 4))
+    assert tr.rays_traced == 20000
+    np.testing.assert_array_equal(np.concatenate(parts), RayTracer(scene.tri_vertices).intersect(o, d).tri)
+    assert (np.concatenate(parts) >= 0).all()             # from inside the closed box every ray hits
+
+
 def test_sampler_matches_sampling_module():
     from uberbake.bake.transport import _gather_dirs
     from uberbake.sampling import gather_directions

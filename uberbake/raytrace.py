@@ -9,9 +9,19 @@ along the geometric normal, where epsilon grows with the magnitude of the
 coordinates (float32 spacing) and with the scene diagonal, so that a shoebox
 in millimetres and a level of several kilometres both self-intersect neither
 nor leak through thin walls.
+
+Threads: embreex releases the GIL while it traces, and numpy releases it in its
+loops, so the ray kernels (``transport.build_transport``, ``direct.direct_light``)
+run their chunks on ``ray_threads()`` threads with :func:`ordered_map`. A tracer
+may be queried from several threads at once: its BVH is committed once under a
+lock and ``rays_traced`` is counted under the same lock.
 """
 from __future__ import annotations
 
+import os
+import threading
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +30,66 @@ CHUNK = 1 << 20
 # 64 float32 ulps of the largest coordinate, and a floor relative to the scene size.
 _ULP_FACTOR = 64.0 * 2.0**-23
 _DIAG_FACTOR = 1e-6
+
+
+def ray_threads() -> int:
+    """Threads the ray kernels use: ``UBERBAKE_THREADS`` if set (>= 1), else the CPUs this
+    process may run on (at most 8: each thread holds one chunk's temporaries)."""
+    env = os.environ.get("UBERBAKE_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            pass
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(8, n))
+
+
+_POOLS: dict = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    with _POOLS_LOCK:
+        p = _POOLS.get(threads)
+        if p is None:
+            p = _POOLS[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="uberbake-ray")
+        return p
+
+
+def ordered_map(fn, jobs, threads: int | None = None):
+    """Yield ``fn(job)`` for each job of the iterable ``jobs``, in job order.
+
+    With ``threads`` > 1 (default ``ray_threads()``) up to ``threads + 1`` jobs run at once on
+    a shared thread pool, so one chunk's numpy work overlaps another chunk's Embree trace;
+    ``jobs`` itself is consumed in the calling thread, in order (draw random numbers there, or
+    give every job its own stream, and results stay bit-identical to ``threads=1``). The caller
+    must not share mutable state between jobs: each ``fn(job)`` writes only its own outputs.
+    An exception in a job is raised here, at that job's turn.
+    """
+    threads = ray_threads() if threads is None else max(1, int(threads))
+    if threads == 1 or threading.current_thread().name.startswith("uberbake-ray"):
+        for j in jobs:                    # serial (and never nest pools: a worker would wait on itself)
+            yield fn(j)
+        return
+    pool = _pool(threads)
+    pending: deque = deque()
+    try:
+        for j in jobs:
+            pending.append(pool.submit(fn, j))
+            if len(pending) > threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        for f in pending:                 # generator closed early or a job failed
+            f.cancel()
+        for f in pending:
+            if not f.cancelled():
+                f.exception()             # wait: the caller's arrays must outlive the job
 
 
 @dataclass(frozen=True)
@@ -77,6 +147,21 @@ class RayTracer:
         if self.n_triangles:
             TriangleMesh(self._scene, tris)
         self.rays_traced = 0
+        self._lock = threading.Lock()
+        self._committed = False
+
+    def _commit(self) -> None:
+        """Build the BVH (Embree does it on the first query) once, before any concurrent query."""
+        with self._lock:
+            if not self._committed:
+                o = np.zeros((1, 3), np.float32)
+                d = np.array([[0.0, 0.0, 1.0]], np.float32)
+                self._scene.run(o, d, dists=np.zeros(1, np.float32), query="OCCLUDED")
+                self._committed = True
+
+    def _count(self, n: int) -> None:
+        with self._lock:
+            self.rays_traced += n
 
     # -- offsets ---------------------------------------------------------------
     def epsilon(self, points: np.ndarray) -> np.ndarray:
@@ -101,6 +186,8 @@ class RayTracer:
         ng = np.zeros((n, 3), np.float32)
         if n == 0 or self.n_triangles == 0:
             return Hits(tri, u, v, t, ng)
+        if not self._committed:
+            self._commit()
         for s in range(0, n, CHUNK):
             e = min(n, s + CHUNK)
             o, d, far = self._prepare(origins, dirs, tfar, s, e)
@@ -114,7 +201,7 @@ class RayTracer:
             tt[~ok] = np.inf
             t[s:e] = tt
             ng[s:e] = r["Ng"]
-        self.rays_traced += n
+        self._count(n)
         return Hits(tri, u, v, t, ng)
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray,
@@ -124,11 +211,13 @@ class RayTracer:
         out = np.zeros(n, bool)
         if n == 0 or self.n_triangles == 0:
             return out
+        if not self._committed:
+            self._commit()
         for s in range(0, n, CHUNK):
             e = min(n, s + CHUNK)
             o, d, far = self._prepare(origins, dirs, tfar, s, e)
             out[s:e] = self._scene.run(o, d, dists=far, query="OCCLUDED") >= 0
-        self.rays_traced += n
+        self._count(n)
         return out
 
     @staticmethod

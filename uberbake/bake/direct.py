@@ -24,7 +24,7 @@ Y1-1 = 0.488603 y, Y10 = 0.488603 z, Y11 = 0.488603 x in world directions.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from typing import Callable, Sequence
 
 import numpy as np
@@ -32,9 +32,11 @@ import numpy as np
 from uberbake import sampling
 from uberbake.bake.error import strata_variance
 from uberbake.errors import LightError
+from uberbake.raytrace import ordered_map
 
-# Shadow rays per occluded() call (receivers are chunked to stay below this).
-CHUNK_RAYS = 1 << 21
+# Shadow rays per occluded() call (receivers are chunked to stay below this; chunks this
+# size keep the temporaries near the caches and give the threads enough jobs to overlap).
+CHUNK_RAYS = 1 << 16
 # Rect solid angles below this fall back to area sampling (spherical rectangle
 # sampling loses digits in sum(angles) - 2 pi; area sampling is near-ideal there).
 _MIN_SPHERICAL_RECT = 1e-4
@@ -79,6 +81,24 @@ def sh_basis(dirs: np.ndarray, order: int = 1) -> np.ndarray:
     if order > 2:
         raise ValueError(f"sh_order {order} not supported (0, 1 or 2)")
     return np.stack(cols, axis=-1)
+
+
+def _sh_into(out: np.ndarray, d: np.ndarray, order: int) -> None:
+    """``np.moveaxis(sh_basis(d, order), -1, 1)`` written into out (m, nc, k) for dirs (m, k, 3)."""
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    out[:, 0] = 0.282095
+    if order >= 1:
+        np.multiply(y, 0.488603, out=out[:, 1])
+        np.multiply(z, 0.488603, out=out[:, 2])
+        np.multiply(x, 0.488603, out=out[:, 3])
+    if order >= 2:
+        out[:, 4] = 1.092548 * x * y
+        out[:, 5] = 1.092548 * y * z
+        out[:, 6] = 0.315392 * (3.0 * z * z - 1.0)
+        out[:, 7] = 1.092548 * x * z
+        out[:, 8] = 0.546274 * (x * x - y * y)
+    if order > 2:
+        raise ValueError(f"sh_order {order} not supported (0, 1 or 2)")
 
 
 # -- light helpers -----------------------------------------------------------------
@@ -337,9 +357,9 @@ def _spherical_rect(p, s, ex, ey, u):
 def _area_to_solid(p, x, n_light, area_pdf):
     """Convert area samples x (m,k,3) with unit normals to (wi, dist, pdf, cos_l)."""
     d = x - p[:, None, :]
-    dist = np.linalg.norm(d, axis=-1)
+    dist = np.sqrt(_dot3(d, d))
     wi = d / np.where(dist > 0, dist, 1.0)[..., None]
-    cos_l = -(wi * n_light).sum(-1)     # cosine at the light between its normal and -wi
+    cos_l = -_dot3(wi, n_light)         # cosine at the light between its normal and -wi
     ok = (cos_l > 1e-12) & (dist > 0)
     pdf = np.where(ok, area_pdf * dist * dist / np.where(ok, cos_l, 1.0), 0.0)
     return wi, dist, pdf, ok
@@ -471,12 +491,24 @@ def _sample_cylinder(light, p, u):
     xl = (u[..., 0] - 0.5) * ln
     phi = 2.0 * np.pi * u[..., 1]
     cp, sp = np.cos(phi), np.sin(phi)
-    x = o + xl[..., None] * m3[0] + (r * cp)[..., None] * m3[1] + (r * sp)[..., None] * m3[2]
-    n_loc = np.stack([np.zeros_like(cp), cp, sp], -1)
-    n_w = _unit(n_loc @ np.linalg.inv(m3).T)
-    dx = ln * m3[0]
-    dphi = 2.0 * np.pi * r * (-sp[..., None] * m3[1] + cp[..., None] * m3[2])
-    jac = np.linalg.norm(np.cross(np.broadcast_to(dx, dphi.shape), dphi), axis=-1)
+    rc, rs = r * cp, r * sp
+    x = np.empty(xl.shape + (3,))
+    for j in range(3):                    # o + xl m3[0] + r cos m3[1] + r sin m3[2]
+        x[..., j] = o[j] + xl * m3[0, j] + rc * m3[1, j] + rs * m3[2, j]
+    # normal: local (0, cos, sin) through the inverse transpose; the area Jacobian
+    # |d/dx x d/dphi| = 2 pi r ln |cos (e0 x e2) - sin (e0 x e1)|: both as quadratic forms
+    # in (cos, sin), so no per-sample (m, k, 3) cross product or norm is needed
+    a = np.linalg.inv(m3).T
+    a1, a2 = a[1], a[2]
+    nn = np.sqrt(np.maximum(cp * cp * (a1 @ a1) + 2.0 * cp * sp * (a1 @ a2) + sp * sp * (a2 @ a2), 0.0))
+    inv_nn = 1.0 / np.where(nn > 0, nn, 1.0)
+    n_w = np.empty(x.shape)
+    for j in range(3):
+        n_w[..., j] = (cp * a1[j] + sp * a2[j]) * inv_nn
+    c02 = np.cross(m3[0], m3[2])
+    c01 = np.cross(m3[0], m3[1])
+    jac2 = cp * cp * (c02 @ c02) - 2.0 * cp * sp * (c02 @ c01) + sp * sp * (c01 @ c01)
+    jac = (2.0 * np.pi * r * ln) * np.sqrt(np.maximum(jac2, 0.0))
     area_pdf = np.where(jac > 0, 1.0 / np.where(jac > 0, jac, 1.0), 0.0)
     wi, dist, pdf, ok = _area_to_solid(p, x, n_w, area_pdf)
     L = _shaped_radiance(light, wi)
@@ -542,13 +574,72 @@ def _is_delta(light) -> bool:
     return light.kind == "distant" and float(light.angle) <= 0.0
 
 
+def _shadow_chunk(points, normals, probe, origins, sh_order, job):
+    """Shadow rays of one receiver chunk of one light (a ``direct_light`` job).
+
+    job : (light, tracer, sel (m,) receiver indices, u (m, k, 2) uniforms, done).
+    Returns (sel, acc (m, 1 + nc, 3) [E, SH...] sums, E_var part (m, 3) or None, rays, done).
+    """
+    light, tr, sel, u, done = job
+    nc = (int(sh_order) + 1) ** 2
+    if light is None:
+        return None, None, None, 0, done
+    k = u.shape[1]
+    p, nr, pr = points[sel], normals[sel], probe[sel]
+    if light.kind == "dome":
+        smp = _sample_dome(light, p, u, nr, pr)
+    else:
+        smp = _SAMPLERS[light.kind](light, p, u)
+    if smp is None:
+        return None, None, None, 0, None
+    wi, dist, L, pdf, valid, xl = smp
+    m = sel.size
+    nr_ = nr[:, None, :]
+    cos = wi[..., 0] * nr_[..., 0] + wi[..., 1] * nr_[..., 1] + wi[..., 2] * nr_[..., 2]
+    active = valid & (pdf > 0) & (pr[:, None] | (cos > 0))
+    if L.strides[:2] != (0, 0):               # radiance varies per sample (shaping, texture)
+        active &= L.max(-1) > 0
+    fi = np.flatnonzero(active)               # flat (receiver, sample) index, receiver-major
+    if fi.size == 0:
+        return None, None, None, 0, None
+    ri = fi // k
+    o = np.take(origins, np.take(sel, ri), axis=0)
+    d = np.take(wi.reshape(-1, 3), fi, axis=0)
+    if xl is None:
+        tfar = None
+    else:
+        xs = np.take(xl.reshape(-1, 3), fi, axis=0)
+        eps = 2.0 * tr.epsilon(_absmax(xs)) + tr.epsilon(_absmax(o))
+        diff = xs - o
+        tfar = np.maximum(np.sqrt(_dot3(diff, diff)) - eps, 0.0)
+    blocked = tr.occluded(o, d, tfar)
+    # dense per-sample weight: 1/(pdf k) where the sample is active and unblocked
+    wgt = np.zeros(m * k)
+    vis = fi[~blocked]
+    wgt[vis] = 1.0 / (np.take(pdf.reshape(-1), vis) * k)
+    wgt = wgt.reshape(m, k)
+    off = (wgt == 0.0)[..., None]           # inactive/blocked samples: exact zeros, so a
+    Lw = L * wgt[..., None]                 # non-finite value there cannot leak (0 * inf)
+    np.copyto(Lw, 0.0, where=off)                                  # (m, k, 3)
+    F = np.empty((m, 1 + nc, k))                                   # [cos+, Y_0, Y_1, ...]
+    F[:, 0] = np.where(pr[:, None], 0.0, np.maximum(cos, 0.0))
+    _sh_into(F[:, 1:], wi, sh_order)
+    np.copyto(F, 0.0, where=np.moveaxis(off, -1, 1))
+    acc = np.matmul(F, Lw)                                         # (m, 1 + nc, 3)
+    var = None
+    if k > 1 or not _is_delta(light):
+        var = strata_variance(Lw * (F[:, 0] * k)[..., None])        # of (m, k, 3) cos L / pdf
+    return sel, acc, var, int(fi.size), None
+
+
 # -- the kernel ---------------------------------------------------------------------------
 def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.ndarray,
                  normals: np.ndarray, receiver_mesh: np.ndarray, *, n_samples: int,
                  rng: np.random.Generator, shadow_tracers: dict | None = None, sh_order: int = 1,
                  geo_normals: np.ndarray | None = None, include_dome: bool = True,
                  chunk_rays: int = CHUNK_RAYS,
-                 progress: Callable[[int, int], None] | None = None) -> DirectResult:
+                 progress: Callable[[int, int], None] | None = None,
+                 threads: int | None = None) -> DirectResult:
     """Direct irradiance and incident-radiance SH from lights[i] for i in light_ids.
 
     lights : the scene's Light records; light_ids : which of them to sum.
@@ -564,7 +655,10 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
         (default: normals). include_dome : sample dome lights here (default; the
         transport must then ignore gather-ray misses) or skip them.
     chunk_rays : receivers are processed in chunks of at most this many rays.
-    progress : optional callback(done_lights, total_lights).
+    progress : optional callback(done_lights, total_lights), called from the calling thread.
+    threads : threads that run receiver chunks at once (default ``raytrace.ray_threads()``);
+        the random draws and the sums keep their order, so the result is bit-identical
+        for any value.
     Returns DirectResult (E (n,3), sh (n,nc,3), rays). Light ``direct`` mode is
     not consulted: the caller picks light_ids (a runtime light still needs its
     direct term as the source of its baked bounces).
@@ -584,78 +678,47 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
     origins = tracer.offset(points, np.where(probe[:, None], 0.0, _unit(gn)))
     shadow_tracers = shadow_tracers or {}
     ids = list(light_ids)
-    for done, li in enumerate(ids):
-        light = lights[li]
-        if light.kind == "dome" and not include_dome:
+    def jobs():
+        """(light, tracer, sel, u, done) per receiver chunk, in order: the rng is drawn here only."""
+        for done, li in enumerate(ids):
+            light = lights[li]
+            if light.kind == "dome" and not include_dome:
+                continue
+            if light.kind not in _SAMPLERS and light.kind != "dome":
+                raise LightError(f"unsupported light kind {light.kind!r}", prim=light.path)
+            if not np.any(_light_radiance(light) > 0):
+                continue
+            tr = shadow_tracers.get(li, tracer)
+            lit = _linked(light, receiver_mesh)
+            bound = _bound(light)
+            if bound is not None:
+                # cull receivers whose hemisphere cannot see the light's bounding sphere
+                c, rb = bound
+                lit &= probe | (((c - points) * normals).sum(-1) > -rb)
+            k = 1 if _is_delta(light) else k_req
+            step = max(1, int(chunk_rays) // k)
+            for s in range(0, n, step):
+                e = min(n, s + step)
+                sel = np.flatnonzero(lit[s:e]) + s
+                if sel.size == 0:
+                    continue
+                yield light, tr, sel, sampling.stratified_2d(sel.size, k, rng), None
+            yield None, None, None, None, done + 1       # end of this light: progress
+
+    # chunks run on ray_threads() threads (one chunk's sampling overlaps another's shadow
+    # rays); the sums are taken here in chunk order, so the result is the same for any count
+    for sel, acc, var, nrays, done in ordered_map(partial(_shadow_chunk, points, normals, probe, origins, sh_order), jobs(), threads):
+        if done is not None:
+            if progress is not None:
+                progress(done, len(ids))
             continue
-        if light.kind not in _SAMPLERS and light.kind != "dome":
-            raise LightError(f"unsupported light kind {light.kind!r}", prim=light.path)
-        if not np.any(_light_radiance(light) > 0):
+        if sel is None:
             continue
-        tr = shadow_tracers.get(li, tracer)
-        lit = _linked(light, receiver_mesh)
-        bound = _bound(light)
-        if bound is not None:
-            # cull receivers whose hemisphere cannot see the light's bounding sphere
-            c, rb = bound
-            lit &= probe | (((c - points) * normals).sum(-1) > -rb)
-        k = 1 if _is_delta(light) else k_req
-        step = max(1, int(chunk_rays) // k)
-        for s in range(0, n, step):
-            e = min(n, s + step)
-            sel = np.flatnonzero(lit[s:e]) + s
-            if sel.size == 0:
-                continue
-            p, nr, pr = points[sel], normals[sel], probe[sel]
-            u = sampling.stratified_2d(sel.size, k, rng)
-            if light.kind == "dome":
-                smp = _sample_dome(light, p, u, nr, pr)
-            else:
-                smp = _SAMPLERS[light.kind](light, p, u)
-            if smp is None:
-                continue
-            wi, dist, L, pdf, valid, xl = smp
-            m = sel.size
-            nr_ = nr[:, None, :]
-            cos = wi[..., 0] * nr_[..., 0] + wi[..., 1] * nr_[..., 1] + wi[..., 2] * nr_[..., 2]
-            active = valid & (pdf > 0) & (pr[:, None] | (cos > 0))
-            if L.strides[:2] != (0, 0):               # radiance varies per sample (shaping, texture)
-                active &= L.max(-1) > 0
-            fi = np.flatnonzero(active)               # flat (receiver, sample) index, receiver-major
-            if fi.size == 0:
-                continue
-            ri = fi // k
-            o = np.take(origins, np.take(sel, ri), axis=0)
-            d = np.take(wi.reshape(-1, 3), fi, axis=0)
-            if xl is None:
-                tfar = None
-            else:
-                xs = np.take(xl.reshape(-1, 3), fi, axis=0)
-                eps = 2.0 * tr.epsilon(_absmax(xs)) + tr.epsilon(_absmax(o))
-                diff = xs - o
-                tfar = np.maximum(np.sqrt(_dot3(diff, diff)) - eps, 0.0)
-            blocked = tr.occluded(o, d, tfar)
-            rays += int(fi.size)
-            # dense per-sample weight: 1/(pdf k) where the sample is active and unblocked
-            wgt = np.zeros(m * k)
-            vis = fi[~blocked]
-            wgt[vis] = 1.0 / (np.take(pdf.reshape(-1), vis) * k)
-            wgt = wgt.reshape(m, k)
-            off = (wgt == 0.0)[..., None]           # inactive/blocked samples: exact zeros, so a
-            Lw = L * wgt[..., None]                 # non-finite value there cannot leak (0 * inf)
-            np.copyto(Lw, 0.0, where=off)                                  # (m, k, 3)
-            F = np.empty((m, 1 + nc, k))                                   # [cos+, Y_0, Y_1, ...]
-            F[:, 0] = np.where(pr[:, None], 0.0, np.maximum(cos, 0.0))
-            F[:, 1:] = np.moveaxis(sh_basis(wi, sh_order), -1, 1)
-            np.copyto(F, 0.0, where=np.moveaxis(off, -1, 1))
-            acc = np.matmul(F, Lw)                                         # (m, 1 + nc, 3)
-            E[sel] += acc[:, 0]
-            sh[sel] += acc[:, 1:]
-            if k > 1 or not _is_delta(light):
-                g = Lw * (F[:, 0] * k)[..., None]                          # (m, k, 3) cos L / pdf
-                E_var[sel] += strata_variance(g)
-        if progress is not None:
-            progress(done + 1, len(ids))
+        rays += nrays
+        E[sel] += acc[:, 0]
+        sh[sel] += acc[:, 1:]
+        if var is not None:
+            E_var[sel] += var
     E = np.where(np.isfinite(E), E, 0.0)
     sh = np.where(np.isfinite(sh), sh, 0.0)
     E_var = np.where(np.isfinite(E_var), E_var, 0.0)

@@ -64,6 +64,7 @@ import scipy.sparse as sp
 
 from uberbake.bake.error import contrast_plan, strata_contrasts
 from uberbake.encode.sh import n_coeffs, sh_basis
+from uberbake.raytrace import ordered_map
 from uberbake.sampling import frame_from_normal, stratified_2d
 
 RNG_BLOCK = 256          # receivers per random stream
@@ -432,7 +433,8 @@ def _tri_emission(scene) -> np.ndarray:
 
 def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_normal, receivers_geo_normal=None,
                     *, n_rays: int, rng: np.random.Generator, sky=None, chunk_receivers: int | None = None,
-                    sh_order: int = 1, cosine_fraction: float = 0.75, progress=None) -> Transport:
+                    sh_order: int = 1, cosine_fraction: float = 0.75, progress=None,
+                    threads: int | None = None) -> Transport:
     """Trace every receiver's gather rays once and record them as a sparse operator.
 
     Parameters
@@ -455,7 +457,10 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         is about 250 bytes * chunk * n_rays on top of the operator.
     sh_order : 1 (L1, 4 coefficients) or 2 (L2, 9).
     cosine_fraction : cosine share of the defensive sampling mixture.
-    progress : optional ``progress(stage, done, total)`` callback, stage "transport".
+    progress : optional ``progress(stage, done, total)`` callback, stage "transport"
+        (called from the calling thread, in chunk order).
+    threads : threads that trace chunks at once (default ``raytrace.ray_threads()``);
+        the result is bit-identical for any value.
 
     Returns
     -------
@@ -502,9 +507,14 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     st = dict(traced=0, hits=0, escaped=0, back_face=0, unmapped=0, rescued=0, lost=0, below_horizon=0,
               t_sample=0.0, t_trace=0.0, t_map=0.0, t_assemble=0.0)
     progress("transport", 0, n)
-    for s0 in range(0, n, chunk):
+    stat_keys = ("traced", "hits", "escaped", "back_face", "unmapped", "rescued", "lost", "below_horizon",
+                 "t_sample", "t_trace", "t_map")
+
+    def one_chunk(s0):
+        """Trace receivers s0..s0+chunk; writes only their rows of the outputs, returns counts."""
         s1 = min(n, s0 + chunk)
         nr = s1 - s0
+        cst = dict.fromkeys(stat_keys, 0)
         t0 = time.perf_counter()
         dirs = np.empty((nr, N, 3), np.float32)
         cos = np.empty((nr, N), np.float32)
@@ -547,11 +557,11 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         n_traced = nr * N if above is None else int(above.sum())
         n_hit = int(hit.sum())
         n_front = int(front.sum())
-        st["traced"] += n_traced
-        st["hits"] += n_hit
-        st["escaped"] += n_traced - n_hit
-        st["back_face"] += n_hit - n_front
-        st["below_horizon"] += nr * N - n_traced
+        cst["traced"] = n_traced
+        cst["hits"] = n_hit
+        cst["escaped"] = n_traced - n_hit
+        cst["back_face"] = n_hit - n_front
+        cst["below_horizon"] = nr * N - n_traced
         tri_s = np.where(front, tri, -1)
         a, b = s0 * N, s1 * N
         status = np.empty(nr * N, np.int8)
@@ -564,9 +574,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
             del c4, w4
         if n_front:
             cnt = np.bincount(status, minlength=4)
-            st["unmapped"] += int(cnt[3]) - (nr * N - n_front)     # non-front rays are status 3
-            st["rescued"] += int(cnt[1])
-            st["lost"] += int(cnt[2])
+            cst["unmapped"] = int(cnt[3]) - (nr * N - n_front)     # non-front rays are status 3
+            cst["rescued"] = int(cnt[1])
+            cst["lost"] = int(cnt[2])
         del status
         # dense terms: emission at front hits, sky at misses
         if emissive_any and n_front:
@@ -586,9 +596,16 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                 sky_SH[s0:s1] = res[:, 1:]
                 sky_con[s0:s1] = strata_contrasts(Ls.reshape(nr, N, 3) * (np.float32(N) * w[:, 0])[..., None], N)
         t3 = time.perf_counter()
-        st["t_sample"] += t1 - t0
-        st["t_trace"] += t2 - t1
-        st["t_map"] += t3 - t2
+        cst["t_sample"] = t1 - t0
+        cst["t_trace"] = t2 - t1
+        cst["t_map"] = t3 - t2
+        return s1, cst
+
+    # chunks run on ray_threads() threads (one chunk's numpy overlaps another's trace);
+    # each writes only its own rows, and counts are summed here in chunk order
+    for s1, cst in ordered_map(one_chunk, range(0, n, chunk), threads):
+        for key in stat_keys:
+            st[key] += cst[key]
         progress("transport", s1, n)
 
     t4 = time.perf_counter()
