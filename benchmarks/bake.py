@@ -6,18 +6,20 @@ a fresh subprocess runs ``bake_stage`` and reports:
 * texels, rays traced (gather + shadow; the rasteriser's placement rays are listed apart);
 * the bake's own ray throughput against raw Embree on the same scene and the same rays:
   every ``RayTracer.intersect`` / ``occluded`` call of the bake is **replayed** through
-  the same tracer, on one thread, with the same float32 rays (its BVH already built, so the
-  raw figure is if anything flattering to Embree). Calls inside the ray kernels are
-  recorded to a spill file and replayed after the kernel returns (the kernels trace on
-  several threads, so an inline replay would overlap their work); calls outside them are
-  replayed at once and subtracted from their stage. Definitions:
+  the same tracer with the same float32 rays (its BVH already built, so the raw figure is
+  if anything flattering to Embree). Calls inside the ray kernels are recorded to a spill
+  file and replayed after the kernel returns, on the same number of threads as the
+  kernels (``raytrace.ordered_map``; an inline replay would overlap their work); calls
+  outside them are replayed at once, on one thread, and subtracted from their stage.
+  Definitions:
 
     bake ray time = wall time of the ray kernels ``transport.build_transport`` (gather
                     sampling, trace, hit -> texel mapping, emission/sky terms, operator
                     assembly) and ``direct.direct_light`` (light sampling, shadow rays,
                     accumulation), on ``raytrace.ray_threads()`` threads, spill writes
                     included;
-    raw time      = time of the replayed intersect/occluded calls of those kernels;
+    raw time      = wall time of the replayed intersect/occluded calls of those kernels,
+                    on the same ``ray_threads()`` threads;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
   ``UBERBAKE_THREADS=1`` gives the single-thread ratio.
 
@@ -144,22 +146,29 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
             return self._query("occluded", o, d, tfar)
 
     def replay_recorded():
-        """Replay (timed) the queries the kernel just made, then empty the spill file."""
+        """Replay (timed) the queries the kernel just made, then empty the spill file.
+
+        The replay runs on as many threads as the kernels (``raytrace.ordered_map`` over the
+        recorded calls, the same chunking as recorded), so bake and raw use the same cores."""
         spill.flush()
         spill.seek(0)
+        jobs = []
         for tr, name, n, has_tfar, key in records:
             o = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
             d = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
             far = np.fromfile(spill, np.float32, n) if has_tfar else None
-            fn = getattr(Base, name)
+            jobs.append((tr, getattr(Base, name), o, d, far, key))
+        if jobs:
             t = time.perf_counter()
-            fn(tr, o, d, far)
+            for _ in rt.ordered_map(lambda j: j[1](j[0], j[2], j[3], j[4]), jobs):
+                pass
             dt = time.perf_counter() - t
-            tr._count(-n)
-            state["rays"] += n
+            for tr, _, o, _, _, key in jobs:
+                tr._count(-len(o))
+                state["rays"] += len(o)
+                kern["rays"][key] = kern["rays"].get(key, 0) + len(o)
             state["raw"] += dt
-            kern["rays"][key] = kern["rays"].get(key, 0) + n
-            kern["raw"][key] = kern["raw"].get(key, 0.0) + dt
+            kern["raw"][jobs[0][5]] = kern["raw"].get(jobs[0][5], 0.0) + dt
         records.clear()
         spill.seek(0)
         spill.truncate()
