@@ -1,21 +1,30 @@
-"""Door bake benchmark: guided vs unguided bounce gathering, error against a reference vs time.
+"""Door bake benchmark: the WHOLE guided door bake against an honest unguided one, error vs time.
 
-    python benchmarks/doors.py [--scene two_rooms|test|both] [--ref 2048] [--counts 16,32,64,128,256]
-                               [--seeds 3,4,5] [--no-leak] [--guide-fraction F] [--cluster-share S]
+    python benchmarks/doors.py [--scene two_rooms|test|both] [--ref 4096] [--counts 16,32,64,128,256]
+                               [--seeds 3,4,5] [--no-leak] [--guide-source photons|radiance|both]
+                               [--plot docs/images]
 
-For each scene the closed base is baked once (draft settings). For each seed the
-door's direct part is baked alone (same seed, so identical to the direct part of
-that seed's full bakes), and the one-bounce component (full bake minus it) is
-baked with n gather rays per receiver, guided and unguided. The error is the
-relative RMS of the bounce component's luminance over the receivers
-(RMS(E - E_ref) / mean(E_ref)), RMS over the seeds, against the mean of a guided
-and an unguided bake at --ref rays (both unbiased; half their difference is
-printed as the reference's own error). Two times, best over the seeds: t_all =
-the whole door bake (direct part, photons, bounce: both modes shoot the photons,
-the unguided one for its bounce-receiver bound), t_b = the bounce stage (guided:
-photons + gather; unguided: gather only). Speed-up at equal error: for each
-unguided point, the guided time to reach that error by log-log interpolation of
-the guided curve (extrapolated with err ~ 1/sqrt(t) outside it, marked *).
+For each scene the closed base is baked once (draft settings). The door's
+contribution S_door (component 1, direct through the door, plus component 2, one
+bounce of it) is baked with k rays per receiver for both components
+(n_direct = n_gather = k), guided and unguided:
+
+* guided: component 1 samples the door's box (spherical rectangles), the bounce's
+  gather rays are steered by the guide clusters (shadow photons by default);
+* unguided (what a plain baker does): the transport's defensive hemisphere mixture
+  for every ray of both components, a ray counting when its closed-state hit is
+  the leaf, then carrying what the open state sees; no photons.
+
+Both share the receiver selection rule and the base lights' open-minus-closed
+term (shadow-ray NEE in both). The error is the relative RMS of S_door's
+luminance over the receivers (RMS(E - E_ref) / mean(E_ref)), RMS over the seeds,
+for all receivers and per side of the opening's plane ("lit" = where most of the
+reference S_door lands). The reference is a guided bake at --ref rays; a
+unguided bake at --ref rays checks it (their difference against the noise the
+curves predict). Time = the whole door bake (``stats['t_total']``: set-up, both
+components, photons), best over the seeds (shared box: +-30%). Speed-up at equal
+error: for each unguided point, the guided time to reach its error, by log-log
+interpolation of the guided curve (extrapolated with err ~ 1/sqrt(t), marked *).
 
 Also measures the leak of the "open state ignores the leaf" assumption: the door
 set baked again with the leaf swung 90 degrees about a hinge (both ways) as an
@@ -66,7 +75,7 @@ def _interp_time(t, e, target):
     return float(np.exp(lt[j] + 2.0 * (le[j] - lg))), True
 
 
-def run(name, counts, n_ref, seeds=(3, 4, 5), leak=True, guide_fraction=None, cluster_share=None):
+def run(name, counts, n_ref, seeds=(3, 4, 5), leak=True, guide_source="radiance", plot=None):
     from uberbake.bake.doors import bake_door, door_sampling_box, prepare_base
     from uberbake.settings import BakeSettings
 
@@ -77,83 +86,99 @@ def run(name, counts, n_ref, seeds=(3, 4, 5), leak=True, guide_fraction=None, cl
     base = prepare_base(scene, st0, rng=np.random.default_rng(0))
     n = base.texels.n
     print(f"\n== {name}: {n} texels, base {time.perf_counter() - t:.2f} s", flush=True)
-    kw = dict(base=base, n_direct=64)
-    gkw = {}
-    if guide_fraction is not None:
-        gkw["guide_fraction"] = guide_fraction
-    if cluster_share is not None:
-        gkw["cluster_share"] = cluster_share
-    direct = {}
-    for sd in seeds:
-        d0 = bake_door(scene, 0, settings=st0, rng=np.random.default_rng(sd), **kw)
-        direct[sd] = _full(d0, n)
 
-    def bounce(guided, k, sd):
-        c = bake_door(scene, 0, settings=st1, rng=np.random.default_rng(sd), guided=guided, n_gather=k,
-                      **kw, **(gkw if guided else {}))
-        return _full(c, n) - direct[sd], c.stats
+    def door(guided, k, sd):
+        c = bake_door(scene, 0, base=base, settings=st1, rng=np.random.default_rng(sd), guided=guided,
+                      n_direct=k, n_gather=k, guide_source=guide_source)
+        return _full(c, n), c.stats
 
     sd0 = seeds[0]
-    ref_g, sref = bounce(True, n_ref, sd0)
-    ref_u, _ = bounce(False, n_ref, sd0)
-    ref = 0.5 * (ref_g + ref_u)
-    # sides of the opening's plane: "lit" = where most door-direct light lands, "far" = the other side
+    ref, sref = door(True, n_ref, sd0)
+    chk, schk = door(False, n_ref, sd0 + 1000)
     lo, hi = door_sampling_box(scene, scene.doors[0])
     ax = int(np.argmin(hi - lo))
     x = base.texels.position[:, ax] - 0.5 * (lo[ax] + hi[ax])
-    lit_sign = np.sign((direct[sd0] * np.sign(x)).sum())
+    lit_sign = np.sign((ref * np.sign(x)).sum())
     keep = ref > 1e-4 * ref.max()
     groups = {"all": keep, "lit side": keep & (np.sign(x) == lit_sign), "far side": keep & (np.sign(x) == -lit_sign)}
 
     def err(v, m):
         return float(np.sqrt(np.mean((v[m] - ref[m]) ** 2)) / max(np.mean(ref[m]), 1e-300)) if m.any() else 0.0
-    print(f"bounce receivers {sref['n_bounce_receivers']}, photons landed {sref['n_photons_landed']}, "
-          f"clusters {sref['n_clusters']}, photon time {sref['t_photons']:.2f} s, direct part "
-          f"{sref['t_direct'] + sref['t_lights']:.2f} s")
-    print(f"reference: mean of guided and unguided at {n_ref} rays (seed {sd0}); its own error, estimated as "
-          "half their difference: " + ", ".join(f"{g} {0.5 * err(ref_g - ref_u + ref, m):.4f}" for g, m in groups.items())
-          + f"; bounce energy guided {ref_g[keep].sum():.4g} unguided {ref_u[keep].sum():.4g}; "
-          + ", ".join(f"{g}: {int(m.sum())} receivers" for g, m in groups.items()))
-    print(f"seeds {list(seeds)}; error = RMS over seeds of the relative RMS error; times are the best over seeds (shared box); "
-          "t_all = whole door bake "
-          "(direct + photons + bounce), t_b = bounce stage (guided: photons + gather; unguided: gather only)")
-    print(f"{'rays':>6} {'mode':>9} {'t_all':>7} {'t_b':>7} " + " ".join(f"{g:>10}" for g in groups))
-    curve = {m: dict(k=[], t_all=[], t_b=[], **{g: [] for g in groups}) for m in ("guided", "unguided")}
+    print(f"receivers: direct {sref['n_direct_receivers']}, bounce {sref['n_bounce_receivers']}; "
+          + ", ".join(f"{g} {int(m.sum())}" for g, m in groups.items())
+          + f"; reference: guided at {n_ref} rays ({sref['t_total']:.1f} s), energy direct "
+          f"{sref['energy_direct']:.4g} bounce {sref['energy_bounce']:.4g}; unguided check at {n_ref} rays: "
+          f"energy direct {schk['energy_direct']:.4g} bounce {schk['energy_bounce']:.4g}")
+    print(f"seeds {list(seeds)}; error = RMS over seeds of the relative RMS error of S_door (components 1 + 2); "
+          "t = whole door bake, best over seeds (shared box)")
+    print(f"{'rays':>6} {'mode':>9} {'t':>7} " + " ".join(f"{g:>10}" for g in groups))
+    curve = {m: dict(k=[], t=[], **{g: [] for g in groups}) for m in ("guided", "unguided")}
     for k in counts:
         for guided in (True, False):
             es = {g: [] for g in groups}
-            ta, tb = [], []
+            ts = []
             for sd in seeds:
-                v, s = bounce(guided, k, sd)
+                v, s = door(guided, k, sd)
                 for g, m in groups.items():
                     es[g].append(err(v, m))
-                ta.append(s["t_total"])
-                tb.append(s["t_bounce"] + (s["t_photons"] if guided else 0.0))
+                ts.append(s["t_total"])
             c = curve["guided" if guided else "unguided"]
-            c["k"].append(k); c["t_all"].append(float(np.min(ta))); c["t_b"].append(float(np.min(tb)))
+            c["k"].append(k); c["t"].append(float(np.min(ts)))
             for g in groups:
                 c[g].append(float(np.sqrt(np.mean(np.square(es[g])))))
-            print(f"{k:>6} {'guided' if guided else 'unguided':>9} {c['t_all'][-1]:>7.3f} {c['t_b'][-1]:>7.3f} "
+            print(f"{k:>6} {'guided' if guided else 'unguided':>9} {c['t'][-1]:>7.3f} "
                   + " ".join(f"{c[g][-1]:>10.4f}" for g in groups), flush=True)
-
-    # speed-up at equal error: for each unguided point, the guided time to reach its error
+    # the reference against the unguided check: their difference vs the noise the curves predict
+    for g, m in groups.items():
+        got = err(chk, m)
+        pred = [np.hypot(curve["unguided"][g][-1], curve["guided"][g][-1]) * np.sqrt(counts[-1] / n_ref)]
+        print(f"reference check ({g}): rel RMS(unguided {n_ref} - guided {n_ref}) = {got:.4f}, "
+              f"predicted noise {pred[0]:.4f}")
     sp = {}
-    for tk in ("t_all", "t_b"):
-        for g in groups:
-            vals = []
-            for i in range(len(counts)):
-                tg, ext = _interp_time(curve["guided"][tk], curve["guided"][g], curve["unguided"][g][i])
-                vals.append((curve["unguided"][tk][i] / tg, ext))
-            sp[(tk, g)] = vals
-    for tk, label in (("t_all", "whole door bake"), ("t_b", "bounce stage")):
-        print(f"speed-up at equal error ({label}), at the unguided error of each ray count "
-              "(* = guided curve extrapolated):")
-        for g in groups:
-            print(f"  {g:>9}: " + "  ".join(f"{k}: {v:.2f}x{'*' if e else ''}"
-                                             for k, (v, e) in zip(counts, sp[(tk, g)])))
+    for g in groups:
+        vals = []
+        for i in range(len(counts)):
+            tg, ext = _interp_time(curve["guided"]["t"], curve["guided"][g], curve["unguided"][g][i])
+            vals.append((curve["unguided"]["t"][i] / tg, ext))
+        sp[g] = vals
+    print("speed-up at equal error (whole door bake), at the unguided error of each ray count "
+          "(* = guided curve extrapolated):")
+    for g in groups:
+        print(f"  {g:>9}: " + "  ".join(f"{k}: {v:.2f}x{'*' if e else ''}" for k, (v, e) in zip(counts, sp[g])))
+    if plot:
+        _plot(name, curve, groups, counts, sp, plot)
     if leak:
+        kw = dict(base=base, n_direct=64)
         _leak(scene, base, st0, kw, n, seeds[0])
     return curve, sp
+
+
+def _plot(name, curve, groups, counts, sp, folder):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    fig, axs = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.6), constrained_layout=True)
+    for ax, g in zip(np.atleast_1d(axs), groups):
+        for mode, style in (("guided", "o-"), ("unguided", "s--")):
+            c = curve[mode]
+            ax.loglog(c["t"], c[g], style, label=mode)
+            for k, tt, e in zip(c["k"], c["t"], c[g]):
+                ax.annotate(str(k), (tt, e), textcoords="offset points", xytext=(3, 3), fontsize=7)
+        ax.set_title(f"{name}: {g}  (speed-up {min(v for v, _ in sp[g]):.1f}-{max(v for v, _ in sp[g]):.1f}x)",
+                     fontsize=9)
+        ax.set_xlabel("whole door bake time (s)")
+        ax.set_ylabel("relative RMS error of S_door")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, f"doors_{name}.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}")
 
 
 def _leak(scene, base, st0, kw, n, seed):
@@ -180,18 +205,18 @@ def _leak(scene, base, st0, kw, n, seed):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="both", choices=("two_rooms", "test", "both"))
-    ap.add_argument("--ref", type=int, default=2048, help="reference gather rays (default 2048)")
-    ap.add_argument("--counts", default="16,32,64,128,256", help="gather ray counts (default 16,32,64,128,256)")
+    ap.add_argument("--ref", type=int, default=4096, help="reference rays per receiver (default 4096)")
+    ap.add_argument("--counts", default="16,32,64,128,256", help="ray counts (default 16,32,64,128,256)")
     ap.add_argument("--seeds", default="3,4,5", help="seeds (default 3,4,5)")
     ap.add_argument("--no-leak", action="store_true", help="skip the leak measurement")
-    ap.add_argument("--guide-fraction", type=float, default=None, help="override bake_door's guide_fraction")
-    ap.add_argument("--cluster-share", type=float, default=None, help="override bake_door's cluster_share")
+    ap.add_argument("--guide-source", default="radiance", choices=("photons", "radiance", "both"),
+                    help="bake_door's guide_source for the guided bounce")
+    ap.add_argument("--plot", default=None, help="folder for doors_<scene>.png (e.g. docs/images)")
     a = ap.parse_args(argv)
     counts = [int(x) for x in a.counts.split(",")]
     seeds = tuple(int(x) for x in a.seeds.split(","))
     for s in (("two_rooms", "test") if a.scene == "both" else (a.scene,)):
-        run(s, counts, a.ref, seeds, leak=not a.no_leak, guide_fraction=a.guide_fraction,
-            cluster_share=a.cluster_share)
+        run(s, counts, a.ref, seeds, leak=not a.no_leak, guide_source=a.guide_source, plot=a.plot)
     return 0
 
 

@@ -322,3 +322,43 @@ def test_leak_blockers_only_remove_light(closed):
     b = bake_door(scene, 0, rng=np.random.default_rng(4), extra_blockers=leaf, **kw)
     assert b.stats["energy_direct"] <= a.stats["energy_direct"] + 1e-12
     assert isinstance(base, DoorBase)
+
+
+def test_unguided_direct_agrees_with_box_sampling(closed):
+    """Component 1 without the box (plain hemisphere gather, as a baker without the
+    door's geometry would do) estimates the same S_door: energies agree within 5
+    standard errors over seeds, per room-A region too; no photons are shot."""
+    scene, base = closed
+    res = {True: [], False: []}
+    part = {True: [], False: []}
+    n = base.texels.n
+    back = _in_room_a_facing_door(base.texels)
+    for guided in (True, False):
+        for seed in range(6):
+            c = bake_door(scene, 0, base=base, settings=SETTINGS, rng=np.random.default_rng(40 + seed),
+                          guided=guided, n_direct=32)
+            res[guided].append(c.stats["energy_direct"])
+            E = np.zeros((n, 3))
+            E[c.receivers] = c.E
+            part[guided].append(E[back, 0].sum())
+            assert np.all(np.isfinite(c.E)) and np.all(c.E >= 0)
+    for d in (res, part):
+        g, u = np.array(d[True]), np.array(d[False])
+        se = np.sqrt(g.var(ddof=1) / g.size + u.var(ddof=1) / u.size)
+        assert se > 0 and abs(g.mean() - u.mean()) < 5 * se, (g, u)
+    # the box sampler is the better estimator (measured ~20x less variance of the energy)
+    assert np.var(res[True], ddof=1) < 0.5 * np.var(res[False], ddof=1)
+    st = dataclasses.replace(SETTINGS, max_bounces=1)
+    c = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(1), guided=False, n_direct=16,
+                  n_gather=16)
+    assert c.stats["rays_photons"] == 0 and c.stats["energy_bounce"] > 0
+
+
+def test_texel_areas_sum_to_the_lightmapped_surface(closed):
+    from uberbake.bake.doors import _texel_area
+    scene, base = closed
+    a = _texel_area(scene, base.atlas, base.texels)
+    v = scene.tri_vertices
+    wa = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    assert np.all(a > 0)
+    np.testing.assert_allclose(a.sum(), wa[base.atlas.tri_page >= 0].sum(), rtol=1e-3)

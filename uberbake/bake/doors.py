@@ -29,7 +29,9 @@ Components of S_door at a texel receiver:
    ``direct_light(open) - direct_light(closed)`` with identical random streams:
    the two estimates share every sample and differ exactly by the shadow rays
    that only the leaf blocks, so the difference is >= 0 and carries no extra
-   variance from the shared samples.
+   variance from the shared samples. Receivers inside the box (its jambs, on
+   the boundary) and the whole unguided mode (``guided=False``) gather with the
+   transport's hemisphere sampler instead, with the same closed-leaf/open rule.
 2. **One bounce, guided.** Door-lit texels reflect ``albedo/pi * E1``; receivers
    gather it with the OPEN tracer. *Shadow photons* leave the opening's faces
    along directions weighted by the radiance flowing through (backward rays into
@@ -335,10 +337,19 @@ def _sample_box(p, om, faces, k, rng):
         x = np.empty((ri.size, 3))
         pf = np.empty(ri.size)
         if sph.any():
+            # the spherical set-up once per (receiver, face): pack the face's slots per row
             j = np.flatnonzero(sph)
-            pts, pdf_s, omega = _spherical_rect(pp[j], s[f], ex[f], ey[f], uu[j])
-            x[j] = pts[:, 0]
-            pf[j] = np.where(np.isfinite(pdf_s) & (omega > 0), pdf_s, 0.0)
+            rows, row_of = np.unique(ri[j], return_inverse=True)
+            sel = np.zeros((n, k), bool)
+            sel[ri[j], si[j]] = True
+            rank = (np.cumsum(sel, axis=1) - 1)[ri[j], si[j]]
+            cnt = sel[rows].sum(1)
+            U = np.full((rows.size, int(cnt.max()), 2), 0.5)
+            U[row_of, rank] = uu[j, 0]
+            pts, pdf_s, omega = _spherical_rect(p[rows], s[f], ex[f], ey[f], U)
+            x[j] = pts[row_of, rank]
+            pdf_r = np.where(np.isfinite(pdf_s) & (omega > 0), pdf_s, 0.0)
+            pf[j] = pdf_r[row_of]
         if (~sph).any():
             j = np.flatnonzero(~sph)
             xa = s[f] + uu[j, 0, 0:1] * ex[f] + uu[j, 0, 1:2] * ey[f]
@@ -353,6 +364,25 @@ def _sample_box(p, om, faces, k, rng):
         pdf[ri, si] = P[ri, f] * pf
     pdf = np.where(np.isfinite(pdf), pdf, 0.0)
     return wi, pdf
+
+
+def _accumulate(rows, c, Y, vals, m):
+    """Per-receiver sums of ray contributions, one pass.
+
+    rows (r,) int sorted receiver index of each ray (in [0, m)); c (r,) float64
+    cos x weight; Y (r, nc) float64 SH basis x weight; vals: list of (r, 3) float64
+    radiances. Returns a list of (E (m, 3), H (m, nc, 3)) float64, one per vals entry.
+    """
+    nc = Y.shape[1]
+    V = np.empty((rows.size, len(vals), 1 + nc, 3))
+    for i, v in enumerate(vals):
+        V[:, i, 0] = c[:, None] * v
+        V[:, i, 1:] = Y[:, :, None] * v[:, None, :]
+    out = np.zeros((m, len(vals), 1 + nc, 3))
+    if rows.size:
+        start = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+        out[rows[start]] = np.add.reduceat(V, start, axis=0)
+    return [(out[:, i, 0], out[:, i, 1:]) for i in range(len(vals))]
 
 
 # -- component 1: direct through the door -----------------------------------------------
@@ -398,13 +428,59 @@ def _direct_through(ds, base, recv, faces, lo, hi, k, rng, nc, sh_order, progres
         wgt = 1.0 / (pdf[rr, ss] * k)
         Y = sh_basis(d[j], sh_order) * wgt[:, None]                     # (m, nc)
         c = cos[rr, ss] * wgt
-        loc = rr
-        for ch in range(3):
-            E_s[a:b, ch] += np.bincount(loc, c * surf[:, ch], minlength=b - a)
-            E_k[a:b, ch] += np.bincount(loc, c * skyv[:, ch], minlength=b - a)
-            for q in range(nc):
-                H_s[a:b, q, ch] += np.bincount(loc, Y[:, q] * surf[:, ch], minlength=b - a)
-                H_k[a:b, q, ch] += np.bincount(loc, Y[:, q] * skyv[:, ch], minlength=b - a)
+        (es, hs), (ek, hk) = _accumulate(rr, c, Y, [surf, skyv], b - a)
+        E_s[a:b] += es; H_s[a:b] += hs; E_k[a:b] += ek; H_k[a:b] += hk
+        progress("door direct", b, r)
+    return E_s, E_k, H_s, H_k, rays
+
+
+def _direct_gather(ds, base, recv, k, rng, nc, sh_order, cosine_fraction, progress):
+    """Unguided component 1: what lies beyond the opening, by plain hemisphere gathering.
+
+    The transport's own sampler (defensive mixture p = f cos/pi + (1-f)/(2 pi),
+    f = ``cosine_fraction``, stratified) from every receiver in ``recv``: a ray counts
+    when its closed-state closest hit is a leaf triangle and then carries what the
+    open state sees (the rule of ``_direct_through``), weighted 1/(k p). Same target
+    and same returns as ``_direct_through``: E_surf (r,3), E_sky (r,3), SH_surf,
+    SH_sky (r,nc,3) float64, rays. This is what a baker without the door's box does.
+    """
+    from uberbake.bake.transport import _gather_dirs
+    from uberbake.encode.sh import sh_basis
+
+    tex = base.texels
+    r = recv.size
+    E_s = np.zeros((r, 3)); E_k = np.zeros((r, 3))
+    H_s = np.zeros((r, nc, 3)); H_k = np.zeros((r, nc, 3))
+    rays = 0
+    step = max(1, _CHUNK_RAYS // k)
+    for a in range(0, r, step):
+        b = min(r, a + step)
+        idx = recv[a:b]
+        p = tex.position[idx].astype(np.float64)
+        nrm = tex.normal[idx].astype(np.float64)
+        gn = tex.geo_normal[idx].astype(np.float64)
+        dirs, cos, pdf = _gather_dirs(nrm, k, rng, cosine_fraction)           # float32
+        ok = (pdf > 0) & (cos > 0) & (np.einsum("nkj,nj->nk", dirs, gn.astype(np.float32)) > 0)
+        ri, si = np.nonzero(ok)
+        if ri.size == 0:
+            continue
+        org = ds.closed.offset(p, gn)[ri]
+        d = dirs[ri, si]
+        hc = ds.closed.intersect(org, d)
+        rays += ri.size
+        j = np.flatnonzero(ds.leaf_tri[np.where(hc.tri >= 0, hc.tri, ds.T)])
+        if j.size == 0:
+            continue
+        dj = _unit(d[j].astype(np.float64))
+        ho = ds.open.intersect(org[j], dj)
+        rays += j.size
+        surf, skyv, _, _, _ = ds.texel_value(ho, dj, base.base_L_out, emission=True, sky=True)
+        rr, ss = ri[j], si[j]
+        wgt = 1.0 / (k * pdf[rr, ss].astype(np.float64))
+        c = np.einsum("mj,mj->m", dj, nrm[rr]) * wgt
+        Y = sh_basis(dj, sh_order) * wgt[:, None]
+        (es, hs), (ek, hk) = _accumulate(rr, c, Y, [surf, skyv], b - a)
+        E_s[a:b] += es; H_s[a:b] += hs; E_k[a:b] += ek; H_k[a:b] += hk
         progress("door direct", b, r)
     return E_s, E_k, H_s, H_k, rays
 
@@ -529,6 +605,39 @@ def _cluster(pos, nrm, flux, cell: float) -> _Clusters:
     sel = order[:nkeep]
     sel = sel[F[sel] > 0]
     return _Clusters(c[sel], rad[sel] * 1.05, nm[sel], F[sel])
+
+
+def _texel_area(scene, atlas, texels) -> np.ndarray:
+    """(n,) float64 world area of each texel: coverage x (world area / atlas pixel area
+    of its triangle); 1 / texels_per_unit^2 where the triangle's pixel area is degenerate."""
+    tri = np.asarray(texels.tri, np.int64)
+    v = np.asarray(scene.tri_vertices, np.float64)[tri]
+    wa = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    uv = np.asarray(atlas.tri_uv_px, np.float64)[tri]
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    pa = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    tpu = max(float(atlas.texels_per_unit), 1e-12)
+    per_px = np.where(pa > 1e-9, wa / np.where(pa > 1e-9, pa, 1.0), 1.0 / (tpu * tpu))
+    return np.asarray(texels.coverage, np.float64) * per_px
+
+
+def _radiance_clusters(pos, nrm, L1, area, cell: float) -> _Clusters:
+    """Clusters of the door-lit texels' reflected flux (no rays).
+
+    pos (n,3), nrm (n,3) float64 texel points and normals; L1 (n,3) float64 their
+    outgoing radiance (albedo/pi * door-direct E); area (n,) float64 world areas.
+    Flux per texel = luminance(L1) * pi * area (a Lambertian emitter's exitance x
+    area), binned as the photons are (``_cluster``).
+    """
+    flux = np.maximum(L1 @ LUMA, 0.0) * np.pi * np.maximum(area, 0.0)
+    j = np.flatnonzero(flux > 0)
+    return _cluster(pos[j], nrm[j], flux[j], cell)
+
+
+def _merge_clusters(a: _Clusters, b: _Clusters, wa: float = 0.5) -> _Clusters:
+    """Both clusters sets, fluxes weighted wa and 1 - wa (a guide only)."""
+    return _Clusters(np.concatenate([a.centre, b.centre]), np.concatenate([a.radius, b.radius]),
+                     np.concatenate([a.normal, b.normal]), np.concatenate([wa * a.flux, (1.0 - wa) * b.flux]))
 
 
 def _guide_weights(p, nrm, cl: _Clusters, box, top: int = 8):
@@ -806,10 +915,9 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
         wgt = 1.0 / denom[ri, si]
         c = cos[ri, si] * wgt
         Y = sh_basis(d, sh_order) * wgt[:, None]
-        for ch in range(3):
-            E[a:b, ch] += np.bincount(ri, c * surf[:, ch], minlength=m)
-            for qq in range(nc):
-                H[a:b, qq, ch] += np.bincount(ri, Y[:, qq] * surf[:, ch], minlength=m)
+        ((eb, hb),) = _accumulate(ri, c, Y, [surf], m)
+        E[a:b] += eb
+        H[a:b] += hb
         progress("door bounce", b, r)
     return E, H, rays
 
@@ -819,7 +927,8 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
               guided: bool = True, progress=None, n_direct: int | None = None, n_gather: int | None = None,
               n_photons: int | None = None, guide_fraction: float = 0.9, cluster_share: float = 0.0,
               cull_fraction: float | None = None, cluster_size: float | None = None,
-              extra_blockers: np.ndarray | None = None, cosine_fraction: float = 0.75) -> DoorContribution:
+              extra_blockers: np.ndarray | None = None, cosine_fraction: float = 0.75,
+              guide_source: str = "radiance") -> DoorContribution:
     """Bake door ``scene.doors[door_index]``'s contribution S_door over the closed base.
 
     Parameters
@@ -827,9 +936,16 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
     scene : BakeScene. base : DoorBase (``prepare_base`` or the pipeline's pieces).
     settings : BakeSettings (gather_samples, light_samples, max_bounces, sh_order).
     rng : np.random.Generator; stage seeds are drawn from it up front.
-    guided : steer the bounce's gather rays toward photon clusters (else the
-        transport's defensive hemisphere mixture for every ray).
-    n_direct : rays toward the opening per receiver (default settings.gather_samples).
+    guided : True: the door's direct light by sampling its box, and the bounce's
+        gather rays steered by the guide clusters. False: the unguided door bake a
+        plain baker does, the transport's defensive hemisphere mixture for every ray
+        of both (same targets, same closed-leaf/open-trace rule, no photons).
+    guide_source : the guided bounce's clusters: 'photons' (shadow photons from
+        the box), 'radiance' (the direct pass's own door-lit texel radiance, no
+        rays; the default: in both test scenes it gives the same per-receiver opening
+        shares as the photons, without their rays) or 'both' (half the weight each).
+    n_direct : component-1 rays per receiver (guided: toward the box; unguided:
+        hemisphere gather rays; default settings.gather_samples).
     n_gather : bounce gather rays per receiver (default settings.gather_samples).
     n_photons : shadow photons (default 8 per direct receiver, at least 2^14).
     guide_fraction : share of a receiver's gather rays aimed at the opening when
@@ -887,8 +1003,24 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
 
     # 1. direct through the door
     t0 = time.perf_counter()
-    E_s, E_k, H_s, H_k, r = _direct_through(ds, base, recv1, faces, lo, hi, k_d, np.random.default_rng(seeds[0]),
-                                            nc, sh_order, progress)
+    drng = np.random.default_rng(seeds[0])
+    # receivers inside the box (the opening's jambs, lintel and sill, on its boundary) see
+    # it over their whole hemisphere: box sampling would be uniform over the sphere there,
+    # worse than the hemisphere sampler, so they gather (unbiased either way)
+    box_in = np.all((pos[recv1] >= lo) & (pos[recv1] <= hi), axis=1) if guided else np.ones(recv1.size, bool)
+    E_s, E_k = np.zeros((recv1.size, 3)), np.zeros((recv1.size, 3))
+    H_s, H_k = np.zeros((recv1.size, nc, 3)), np.zeros((recv1.size, nc, 3))
+    r = 0
+    for sel, fn in ((~box_in, "box"), (box_in, "gather")):
+        if not sel.any():
+            continue
+        if fn == "box":
+            out = _direct_through(ds, base, recv1[sel], faces, lo, hi, k_d, drng, nc, sh_order, progress)
+        else:
+            out = _direct_gather(ds, base, recv1[sel], k_d, drng, nc, sh_order, cosine_fraction, progress)
+        E_s[sel], E_k[sel], H_s[sel], H_k[sel] = out[:4]
+        r += out[4]
+    st["n_direct_gathered"] = int(box_in.sum())
     st["rays_direct"] = r
     st["t_direct"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -913,33 +1045,44 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
     st.update(rays_photons=0, rays_gather=0, n_bounce_receivers=0, n_photons_landed=0, n_clusters=0,
               energy_bounce=0.0, energy_further=0.0, energy_dropped_further=0.0, t_photons=0.0, t_bounce=0.0,
               t_further=0.0)
+    if guide_source not in ("photons", "radiance", "both"):
+        raise ValueError(f"guide_source must be 'photons', 'radiance' or 'both', not {guide_source!r}")
     if int(settings.max_bounces) >= 1 and E1_src.any():
-        # photons -> clusters (the guide; also the bounce receivers' bound)
-        t0 = time.perf_counter()
-        prng = np.random.default_rng(seeds[2])
-        M = int(n_photons) if n_photons is not None else max(1 << 14, 8 * max(int(recv1.size), 1))
-        ppos, pn, pflux, r, flow = _shoot_photons(scene, ds, base, faces, M, prng,
-                                                  tuple(base.light_ids) + tuple(base.runtime_light_ids),
-                                                  max(1, int(settings.light_samples) // 8))
-        cell = float(cluster_size) if cluster_size else 0.25 * float((hi - lo).max())
-        cl = _cluster(ppos, pn, pflux, cell)
-        st.update(rays_photons=r, n_photons_landed=int(ppos.shape[0]), n_clusters=int(cl.flux.size),
-                  photon_flow=flow, t_photons=time.perf_counter() - t0)
-        # bounce receivers: cluster-flux bound above cull * brightest direct
         L1 = albedo / np.pi * E1_src
+        cell = float(cluster_size) if cluster_size else 0.25 * float((hi - lo).max())
+        # clusters of the door-lit texels' own reflected flux (no rays): the bounce
+        # receivers' bound in both modes, and a guide source
+        t0 = time.perf_counter()
+        rcl = _radiance_clusters(pos, nrm, L1, _texel_area(scene, base.atlas, tex), cell)
+        st["t_clusters"] = time.perf_counter() - t0
+        cl = rcl
+        if guided and guide_source != "radiance":
+            # photons -> clusters (the guide)
+            t0 = time.perf_counter()
+            prng = np.random.default_rng(seeds[2])
+            M = int(n_photons) if n_photons is not None else max(1 << 14, 8 * max(int(recv1.size), 1))
+            ppos, pn, pflux, r, flow = _shoot_photons(scene, ds, base, faces, M, prng,
+                                                      tuple(base.light_ids) + tuple(base.runtime_light_ids),
+                                                      max(1, int(settings.light_samples) // 8))
+            pcl = _cluster(ppos, pn, pflux, cell)
+            cl = pcl if guide_source == "photons" else _merge_clusters(pcl, rcl)
+            st.update(rays_photons=r, n_photons_landed=int(ppos.shape[0]), photon_flow=flow,
+                      t_photons=time.perf_counter() - t0)
+        st["n_clusters"] = int(cl.flux.size)
+        # bounce receivers: the texel-cluster flux bound above cull * brightest direct
         e_ref = float((E1_src @ LUMA).max())
         cand2 = np.flatnonzero(cand)
-        if cl.flux.size:
+        if rcl.flux.size:
             bound = np.zeros(cand2.size)
-            step = max(1, _GUIDE_EVAL // max(cl.flux.size, 1))
+            step = max(1, _GUIDE_EVAL // max(rcl.flux.size, 1))
             for a in range(0, cand2.size, step):
                 pp = pos[cand2[a:a + step]]
-                d = np.linalg.norm(cl.centre[None] - pp[:, None], axis=2)
-                dd = np.maximum(d - cl.radius[None], 0.0)
+                d = np.linalg.norm(rcl.centre[None] - pp[:, None], axis=2)
+                dd = np.maximum(d - rcl.radius[None], 0.0)
                 with np.errstate(divide="ignore", over="ignore"):
-                    bound[a:a + step] = np.where(dd > 0, cl.flux[None] / (np.pi * np.maximum(dd, 1e-300) ** 2),
+                    bound[a:a + step] = np.where(dd > 0, rcl.flux[None] / (np.pi * np.maximum(dd, 1e-300) ** 2),
                                                  np.inf).sum(1)
-            # photon fluxes are luminance W; E bound in luminance, vs the door's direct peak
+            # cluster fluxes are luminance W; E bound in luminance, vs the door's direct peak
             keep2 = bound >= cull * e_ref
         else:
             keep2 = np.zeros(cand2.size, bool)
