@@ -34,20 +34,16 @@ REACH_RAYS = 16384
 _GOLDEN = np.pi * (3.0 - np.sqrt(5.0))
 
 
-def light_reach(light, tracer, n_rays: int = REACH_RAYS):
-    """World box (lo (3,), hi (3,)) holding every surface ``light`` can light directly, or
-    None (distant / dome lights, ``n_rays`` 0: unbounded).
+def reach_box(tracer, origins: np.ndarray, centre, radius: float, n_rays: int = REACH_RAYS):
+    """World box (lo (3,), hi (3,)) of the surfaces visible from ``origins`` (k, 3).
 
-    Rays leave the points of `light_points` (cycled) along a Fibonacci sphere of
-    ``n_rays`` directions (deterministic); the box holds their closest hits and the
-    light's bounding sphere twice over, grown by 1.5 x (angular gap per origin) x the
-    farthest hit, so surfaces between two neighbouring rays are inside. A region lit
-    only through a gap narrower than that angular gap can be missed (as with
-    `visible_candidates`, a grille). Returns (lo, hi, rays traced).
+    Rays leave the origins (cycled) along a Fibonacci sphere of ``n_rays`` directions
+    (deterministic); the box holds their closest hits and the ball (centre, 2 radius),
+    grown by 1.5 x (angular gap per origin) x the farthest hit, so surfaces between two
+    neighbouring rays are inside. A surface seen only through a gap narrower than that
+    angular gap can be missed (a grille). Returns (lo, hi, rays traced).
     """
-    if light.kind in ("distant", "dome") or n_rays <= 0:
-        return None
-    origins = light_points(light)
+    origins = np.asarray(origins, np.float64).reshape(-1, 3)
     k = origins.shape[0]
     i = np.arange(n_rays, dtype=np.float64) + 0.5
     z = 1.0 - 2.0 * i / n_rays
@@ -56,8 +52,8 @@ def light_reach(light, tracer, n_rays: int = REACH_RAYS):
     d = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
     o = origins[np.arange(n_rays) % k]
     h = tracer.intersect(o, d)
-    c, rad = _light_centre_radius(light)
-    lo, hi = c - 2.0 * rad, c + 2.0 * rad
+    c = np.asarray(centre, np.float64)
+    lo, hi = c - 2.0 * radius, c + 2.0 * radius
     ok = h.hit & np.isfinite(h.t)
     if ok.any():
         t = h.t[ok].astype(np.float64)
@@ -67,6 +63,22 @@ def light_reach(light, tracer, n_rays: int = REACH_RAYS):
         lo = np.minimum(lo, p.min(axis=0)) - grow
         hi = np.maximum(hi, p.max(axis=0)) + grow
     return lo, hi, n_rays
+
+
+def light_reach(light, tracer, n_rays: int = REACH_RAYS):
+    """`reach_box` of a light (rays from the points of `light_points`), or None for
+    distant / dome lights and ``n_rays`` 0 (unbounded). Returns (lo, hi, rays)."""
+    if light.kind in ("distant", "dome") or n_rays <= 0:
+        return None
+    c, rad = _light_centre_radius(light)
+    return reach_box(tracer, light_points(light), c, rad, n_rays)
+
+
+def in_box(points: np.ndarray, box) -> np.ndarray:
+    """(n,) bool: points (n, 3) inside box (lo, hi, ...); all True for box None."""
+    if box is None:
+        return np.ones(points.shape[0], bool)
+    return np.all((points >= box[0]) & (points <= box[1]), axis=1)
 
 
 def direct_culled(lights, light_ids, tracer, points, normals, receiver_mesh, *, n_samples, rng,
@@ -99,9 +111,8 @@ def direct_culled(lights, light_ids, tracer, points, normals, receiver_mesh, *, 
         if reach is None:
             inside = np.arange(n)
         else:
-            lo, hi, rr = reach
-            rays += rr
-            inside = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+            rays += reach[2]
+            inside = np.flatnonzero(in_box(points, reach))
         if inside.size == 0:
             continue
         b = irradiance_bound(light, points[inside])

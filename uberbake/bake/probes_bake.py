@@ -338,7 +338,8 @@ def _accumulate(index, weights, L, n):
 
 
 def _prop_spheres(scene, radiance, local_grids):
-    """Per local grid: (tri mask (T,), centre (3,), radius) of the prop triangles it lights."""
+    """Per local grid: (tri mask (T,), centre (3,), radius, reach origins (k, 3)) of the prop
+    triangles it lights (None where it lights none)."""
     tv = np.asarray(scene.tri_vertices, np.float64).reshape(-1, 3, 3)
     prop = radiance.tri_prop[:-1]
     owner = np.full(tv.shape[0], -1, np.int64)
@@ -358,8 +359,21 @@ def _prop_spheres(scene, radiance, local_grids):
             continue
         v = tv[m].reshape(-1, 3)
         lo, hi = v.min(0), v.max(0)
-        out.append((m, 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))))
+        radius = 0.5 * float(np.linalg.norm(hi - lo))
+        # reach origins: up to _REACH_ORIGINS triangle centroids, nudged off the surface
+        ids = np.flatnonzero(m)
+        ids = ids[np.linspace(0, ids.size - 1, min(ids.size, _REACH_ORIGINS)).astype(np.int64)]
+        t = tv[ids]
+        ng = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        ng /= np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-300)
+        origins = t.mean(1) + ng * max(1e-4 * radius, 1e-9)
+        out.append((m, 0.5 * (lo + hi), radius, origins))
     return out
+
+
+#: rays and origins of each prop's reach box (`uberbake.bake.culling.reach_box`)
+_REACH_RAYS = 32768
+_REACH_ORIGINS = 32
 
 
 def _texel_correction_records(tracer, texels, spheres, k, root, sh_order, omega_min, radiance):
@@ -368,6 +382,7 @@ def _texel_correction_records(tracer, texels, spheres, k, root, sh_order, omega_
     Returns dict texel (m,), w (m, 1 + nc) [cos/pdf/k, Y_c/pdf/k], points, normals, albedo,
     plus counts.
     """
+    from uberbake.bake.culling import in_box, reach_box
     from uberbake.sampling import frame_from_normal, stratified_2d, uniform_cone
 
     pos = np.asarray(texels.position, np.float64)
@@ -380,10 +395,15 @@ def _texel_correction_records(tracer, texels, spheres, k, root, sh_order, omega_
     for g, sph in enumerate(spheres):
         if sph is None:
             continue
-        mask, c, r = sph
+        mask, c, r, origins = sph
+        # only texels in the box the prop's surface can see (its room, through openings):
+        # without it every texel of a level paired with every prop (O(texels x props))
+        box = reach_box(tracer, origins, c, r, _REACH_RAYS)
+        rays += box[2]
+        near = valid & in_box(pos, box)
         v = c - pos
         dist = np.linalg.norm(v, axis=1)
-        facing = valid & ((v * gnm).sum(1) > -r)
+        facing = near & ((v * gnm).sum(1) > -r)
         inside = dist <= r * (1.0 + 1e-9)
         s2 = np.where(inside, 1.0, (r / np.maximum(dist, 1e-300)) ** 2)
         cos_max = np.where(inside, 0.0, np.sqrt(np.maximum(0.0, 1.0 - s2)))

@@ -105,9 +105,10 @@ class LocalGrid:
         x = np.asarray(points, np.float64).reshape(-1, 3)
         hi = self.origin + (self.dims - 1) * self.spacing
         inside = np.all((x >= self.origin) & (x <= hi), axis=1)
-        if x.shape[0] == 0:
-            return inside
-        return inside & self._corners(x)[3]
+        sel = np.flatnonzero(inside)
+        if sel.size:                      # the lattice lookup only for points in the box
+            inside[sel] = self._corners(x[sel])[3]
+        return inside
 
     def interpolate(self, sh: np.ndarray, grad: np.ndarray | None, points: np.ndarray, *,
                     mode: str = "gradient") -> np.ndarray:
