@@ -132,8 +132,11 @@ def run(name, counts, n_ref, seeds=(3, 4, 5), leak=True, guide_source="radiance"
     for g, m in groups.items():
         got = err(chk, m)
         pred = [np.hypot(curve["unguided"][g][-1], curve["guided"][g][-1]) * np.sqrt(counts[-1] / n_ref)]
+        # the reference's own noise, predicted from the guided curve's last point (err ~ 1/sqrt(k)):
+        # the measured errors include it, so errors near it flatten both curves
+        ref_noise = curve["guided"][g][-1] * np.sqrt(counts[-1] / n_ref)
         print(f"reference check ({g}): rel RMS(unguided {n_ref} - guided {n_ref}) = {got:.4f}, "
-              f"predicted noise {pred[0]:.4f}")
+              f"predicted noise {pred[0]:.4f}; reference noise ~{ref_noise:.4f}")
     sp = {}
     for g in groups:
         vals = []

@@ -281,14 +281,15 @@ def test_guided_and_unguided_agree():
     np.testing.assert_allclose(np.mean(full[True], 0)[lit].sum(), np.mean(full[False], 0)[lit].sum(), rtol=0.05)
 
 
-@pytest.mark.parametrize("p", [(1.0, 1.0, 1.0), (0.3, 0.2, 1.9), (2.08, 1.0, 1.0), (-100.0, 1.0, 1.0)])
-def test_opening_lobe_pdf_matches_its_sampler(p):
+@pytest.mark.parametrize("plane", ["mid", "lo"])
+@pytest.mark.parametrize("p", [(1.0, 1.0, 1.0), (0.3, 0.2, 1.9), (1.98, 1.0, 1.0), (-100.0, 1.0, 1.0)])
+def test_opening_lobe_pdf_matches_its_sampler(p, plane):
     """The opening lobe's pdf integrates to 1 over the sphere and is > 0 on its samples,
     with E[1/pdf] = the rectangle's solid angle (spherical and far-away area sampling)."""
     from uberbake.bake.doors import _opening_rect, _rect_pdf, _rect_solid_angle, _sample_rect
     from uberbake import sampling
 
-    rect = _opening_rect(DOOR_LO, DOOR_HI)
+    rect = _opening_rect(DOOR_LO, DOOR_HI, plane)
     p = np.array([p], np.float64)
     omega = _rect_solid_angle(p, rect)
     assert omega[0] > 0
@@ -310,6 +311,26 @@ def test_opening_lobe_pdf_matches_its_sampler(p):
     du, _ = sampling.uniform_sphere(rng.random((200000, 2)))
     x = 4 * np.pi * _rect_pdf(p, du[None], rect, omega)[0]
     assert abs(x.mean() - 1.0) < 5 * x.std() / np.sqrt(x.size), (x.mean(), x.std() / np.sqrt(x.size))
+
+
+def test_opening_lobe_covers_the_near_half_of_the_tunnel():
+    """The lobe aims at the entrance on the receiver's side: a ray from that side to the
+    tunnel's near-half jamb crosses it (the mid-plane missed it), and so does every ray
+    that crosses the mid-plane inside the opening."""
+    from uberbake.bake.doors import _opening_rect, _rect_pdf, _rect_solid_angle
+
+    lo, hi = DOOR_LO, DOOR_HI
+    p = np.array([[1.0, 1.0, 1.0]])
+    jamb = np.array([2.03, 1.0, lo[2]])                       # near-half jamb, x < the mid-plane
+    d = (jamb - p[0]) / np.linalg.norm(jamb - p[0])
+    near, mid = _opening_rect(lo, hi, "lo"), _opening_rect(lo, hi)
+    assert near[0][0] == lo[0] and mid[0][0] == 0.5 * (lo[0] + hi[0])
+    assert _rect_pdf(p, d[None, None], near, _rect_solid_angle(p, near))[0, 0] > 0
+    assert _rect_pdf(p, d[None, None], mid, _rect_solid_angle(p, mid))[0, 0] == 0
+    rng = np.random.default_rng(1)
+    x = np.column_stack([np.full(2000, mid[0][0]), rng.uniform(lo[1], hi[1], 2000), rng.uniform(lo[2], hi[2], 2000)])
+    dd = (x - p) / np.linalg.norm(x - p, axis=1, keepdims=True)
+    assert np.all(_rect_pdf(p, dd[None], near, _rect_solid_angle(p, near)) > 0)
 
 
 def test_leak_blockers_only_remove_light(closed):

@@ -41,7 +41,8 @@ Components of S_door at a texel receiver:
    dominant normal axis) of reflected flux. A receiver's share q of cluster score
    lying on the other side of the opening's plane is light that can only come
    through the opening: ``guide_fraction * q`` of its gather rays are aimed at the
-   opening (spherical-rectangle sampling of its mid-plane), optionally
+   opening (spherical-rectangle sampling of its entrance on the receiver's side and of
+   its mid-plane, half each), optionally
    ``cluster_share`` of the rest at cones around its best same-side clusters, and
    the others use the transport's defensive hemisphere mixture. Receivers with
    q = 0 (door light from their own side only) cost what unguided ones cost. All
@@ -700,17 +701,21 @@ def _guide_pdf(dirs, P, omc, axes):
 
 # -- component 2: one guided bounce ------------------------------------------------------
 _PHI = 0.6180339887498949        # golden-ratio stride of the per-slot lobe choice
+_ENTRANCE_SHARE = 0.5            # share of the opening lobe aimed at the receiver-side entrance; the rest
+#                                  at the mid-plane (docs/doors.md: 0.5 is within 1.2x of the best of both)
 
 
-def _opening_rect(lo, hi):
-    """The opening's mid-plane rectangle (across the box's thinnest axis).
+def _opening_rect(lo, hi, plane: str = "mid"):
+    """A rectangle across the box's thinnest axis: its mid-plane (``plane='mid'``) or
+    its face at the low / high end of that axis (``'lo'`` / ``'hi'``: the opening's
+    entrance on a receiver's side, which every ray into the tunnel crosses).
 
     Returns (s (3,) corner, ex (3,), ey (3,) edges, n (3,) unit normal, axis int).
     """
     ax = int(np.argmin(hi - lo))
     a, b = (ax + 1) % 3, (ax + 2) % 3
     s = np.asarray(lo, np.float64).copy()
-    s[ax] = 0.5 * (lo[ax] + hi[ax])
+    s[ax] = {"mid": 0.5 * (lo[ax] + hi[ax]), "lo": lo[ax], "hi": hi[ax]}[plane]
     ex = np.zeros(3); ex[a] = hi[a] - lo[a]
     ey = np.zeros(3); ey[b] = hi[b] - lo[b]
     n = np.zeros(3); n[ax] = 1.0
@@ -820,8 +825,11 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
     against cumulative shares, u_r uniform per receiver, so slot j is in each lobe
     with exactly that lobe's share):
 
-    * the opening (spherical-rectangle sampling of the opening's mid-plane) with
-      share a_b = guide_fraction * q (q from ``_opening_share``);
+    * the opening, share a_b = guide_fraction * q (q from ``_opening_share``):
+      spherical-rectangle sampling of the box face on the receiver's side of the
+      opening's mid-plane (the entrance every ray into the tunnel crosses, so the
+      tunnel's near-half walls are in the lobe) for ``_ENTRANCE_SHARE`` of it, and of
+      the mid-plane (tighter around what lies beyond) for the rest;
     * photon-cluster cones with share a_c = guide_fraction * (1 - q) * cluster_share
       (only receivers with a_c > 0 pay for the cone pdf);
     * the transport's defensive hemisphere mixture p_h with the rest (>= 1 - guide_fraction).
@@ -845,7 +853,13 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
     use_guide = guided and K > 0 and guide_fraction > 0
     gf = float(np.clip(guide_fraction, 0.0, 1.0))
     lo, hi = box
-    rect = _opening_rect(lo, hi)
+    # the opening lobe aims at the box face on the receiver's own side (the opening's
+    # entrance there): light from beyond it, the whole tunnel (jambs, lintel, sill) included,
+    # can only arrive through it. The mid-plane missed the tunnel's near half, lit by its
+    # far half's texels through bilinear taps (docs/doors.md, far side)
+    rects = (_opening_rect(lo, hi, "lo"), _opening_rect(lo, hi, "hi"), _opening_rect(lo, hi, "mid"))
+    ax_o = rects[0][4]
+    c_o = 0.5 * (lo[ax_o] + hi[ax_o])
     slot = (np.arange(k) * _PHI) % 1.0
     step = max(1, _CHUNK_RAYS // k)
     for a in range(0, r, step):
@@ -864,20 +878,43 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
         gb = rows_c
         if use_guide:
             q = _opening_share(p, nrm, cl, box)
-            omega = _rect_solid_angle(p, rect)
+            hi_side = p[:, ax_o] > c_o                                         # which entrance
             inside = np.all((p >= lo) & (p <= hi), axis=1)
-            cn = np.stack([rect[0], rect[0] + rect[1], rect[0] + rect[2], rect[0] + rect[1] + rect[2]])
-            sees = (np.einsum("ncj,nj->nc", cn[None] - p[:, None], nrm) > 0).any(1)
-            a_b = np.where((omega > 0) & ~inside & sees, gf * q, 0.0)
+            # omega (m, 3) per rect; frac (m, 3): the opening lobe's split between them.
+            # Receivers inside the box keep a_b = 0 (aiming them at the mid-plane was measured
+            # worse than the hemisphere: docs/doors.md)
+            omega = np.zeros((m, 3))
+            frac = np.zeros((m, 3))
+            sees = np.zeros(m, bool)
+            for r_, rect in enumerate(rects):
+                j = np.flatnonzero(~inside & ((hi_side if r_ == 1 else ~hi_side) if r_ < 2 else True))
+                if j.size == 0:
+                    continue
+                omega[j, r_] = _rect_solid_angle(p[j], rect)
+                if r_ < 2:                                   # the entrance: is it above the horizon?
+                    cn = np.stack([rect[0], rect[0] + rect[1], rect[0] + rect[2], rect[0] + rect[1] + rect[2]])
+                    sees[j] = (np.einsum("ncj,nj->nc", cn[None] - p[j, None], nrm[j]) > 0).any(1)
+            ent = np.where(hi_side, 1, 0)
+            rr_ = np.arange(m)
+            frac[rr_, ent] = np.where(omega[:, 2] > 0, _ENTRANCE_SHARE, 1.0)
+            frac[:, 2] = 1.0 - frac[rr_, ent]
+            a_b = np.where((omega[rr_, ent] > 0) & ~inside & sees, gf * q, 0.0)
             if cluster_share > 0:
                 a_c = gf * (1.0 - q) * float(cluster_share)
             v = (slot[None, :] + rng.random((m, 1))) % 1.0                     # (m, k)
             in_b = v < a_b[:, None]
             in_c = (~in_b) & (v < (a_b + a_c)[:, None])
             gb = np.flatnonzero(a_b > 0)
-            if gb.size:
-                ri, si, db = _sample_rect(p[gb], u[gb], in_b[gb], rect, omega[gb])
-                dirs[gb[ri], si] = db
+            cum = np.cumsum(frac, axis=1) * a_b[:, None]                       # (m, 3)
+            gbs = []
+            for r_, rect in enumerate(rects):
+                g_ = gb[frac[gb, r_] > 0]
+                gbs.append(g_)
+                if g_.size:
+                    lo_v = cum[g_, r_ - 1, None] if r_ else 0.0
+                    pick = in_b[g_] & (v[g_] >= lo_v) & (v[g_] < cum[g_, r_, None])
+                    ri, si, db = _sample_rect(p[g_], u[g_], pick, rect, omega[g_, r_])
+                    dirs[g_[ri], si] = db
             rows_c = np.flatnonzero(a_c > 0)
             if rows_c.size:
                 P, omc, axes, _ = _guide_weights(p[rows_c], nrm[rows_c], cl, box)
@@ -896,7 +933,9 @@ def _bounce(ds, base, recv, L1, cl, box, faces, k, guided, guide_fraction, clust
         a_h = 1.0 - a_b - a_c
         mix = a_h[:, None] * sampling.mixture_pdf(cos, cosine_fraction)
         if use_guide and gb.size:
-            mix[gb] += a_b[gb, None] * _rect_pdf(p[gb], dirs[gb], rect, omega[gb])
+            for r_, (g_, rect) in enumerate(zip(gbs, rects)):
+                if g_.size:
+                    mix[g_] += (a_b[g_] * frac[g_, r_])[:, None] * _rect_pdf(p[g_], dirs[g_], rect, omega[g_, r_])
         if rows_c.size:
             live = rows_c[a_c[rows_c] > 0]
             if live.size:
