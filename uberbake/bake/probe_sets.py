@@ -261,10 +261,38 @@ def _bounce(ctx, sh, texel_L_out):
         sh[probes] += add
 
 
+def _record_owners(ctx) -> np.ndarray:
+    """(r,) int64 per prop record: the local grid whose probes answer its point (the first that
+    covers it, as `evaluate_probes` picks), -2 = a global grid, -1 = nothing. Cached on ctx."""
+    own = getattr(ctx, "_record_owner", None)
+    if own is not None:
+        return own
+    rec = ctx.probes.prop_records
+    pts = np.asarray(rec["points"], np.float64).reshape(-1, 3)
+    own = np.full(pts.shape[0], -1, np.int64)
+    todo = np.isfinite(pts).all(1) & np.isfinite(np.asarray(rec["normals"], np.float64).reshape(-1, 3)).all(1)
+    for i, (g, _, _) in enumerate(ctx.probes.local):
+        if g.n_probes == 0 or not todo.any():
+            continue
+        cand = np.flatnonzero(todo)
+        sel = cand[g.covers(pts[cand])]
+        own[sel] = i
+        todo[sel] = False
+    if ctx.probes.global_ and todo.any():
+        own[todo] = -2
+    ctx._record_owner = own
+    return own
+
+
 def _prop_reflection(ctx, sh):
     """Iterate sh (P, 4, 3) in place to its fixed point with the light the set's own probe field
     reflects off ``localGrid`` props (the rays recorded in ``ProbeBake.prop_records``), as the
-    base probes do. Returns inner iterations."""
+    base probes do. Returns inner iterations.
+
+    Only the set's region is touched: a record is evaluated only when the grid answering its
+    point (`_record_owners`) holds non-zero values of the set, and only those local grids get
+    their gradients fitted. The others contribute exactly 0 (the same sums as evaluating every
+    record: the skipped terms are zeros), so a set costs its region, not the level's props."""
     from uberbake.bake.probes_bake import _INNER_MAX, _INNER_TOL, _accumulate, _Field
     from uberbake.probes.local_grid import fit_gradients
 
@@ -275,15 +303,30 @@ def _prop_reflection(ctx, sh):
     nl = int(offs[-1])
     gl_offs = nl + np.concatenate([[0], np.cumsum([g.n_probes for g, _ in ctx.probes.global_])]).astype(np.int64)
     bounds = [(gi.bounds_min, gi.bounds_max) for gi in ctx.probes.global_info]
+    owner = _record_owners(ctx)
     src = sh.copy()
     cur = sh.copy()
     it = 0
     for it in range(1, _INNER_MAX + 1):
-        loc = [(g, cur[offs[i]:offs[i + 1]], fit_gradients(g, cur[offs[i]:offs[i + 1]]))
-               for i, (g, _, _) in enumerate(ctx.probes.local)]
-        glo = [(g, cur[gl_offs[j]:gl_offs[j + 1]]) for j, (g, _) in enumerate(ctx.probes.global_)]
-        Lp = _Field(loc, glo, bounds).outgoing(rec["points"], rec["normals"], rec["albedo"])
-        new = src + _accumulate(rec["probe"], rec["Yw"], Lp, sh.shape[0])
+        active = [i for i in range(len(ctx.probes.local)) if np.any(cur[offs[i]:offs[i + 1]])]
+        use = np.isin(owner, np.asarray(active, np.int64))
+        if np.any(cur[nl:]):
+            use |= owner == -2
+        idx = np.flatnonzero(use)
+        Lp = np.zeros((idx.size, 3))
+        pts, nrm = rec["points"][idx], rec["normals"][idx]
+        for i in active:
+            m = np.flatnonzero(owner[idx] == i)
+            if m.size:
+                g = ctx.probes.local[i][0]
+                c = cur[offs[i]:offs[i + 1]]
+                loc = [(g, c, fit_gradients(g, c))]
+                Lp[m] = _Field(loc, [], []).outgoing(pts[m], nrm[m], rec["albedo"][idx[m]])
+        m = np.flatnonzero(owner[idx] == -2)
+        if m.size:
+            glo = [(g, cur[gl_offs[j]:gl_offs[j + 1]]) for j, (g, _) in enumerate(ctx.probes.global_)]
+            Lp[m] = _Field([], glo, bounds).outgoing(pts[m], nrm[m], rec["albedo"][idx[m]])
+        new = src + _accumulate(rec["probe"][idx], rec["Yw"][idx], Lp, sh.shape[0])
         change = float(np.abs(new - cur).sum()) / max(float(np.abs(new).sum()), 1e-300)
         cur = new
         if change < _INNER_TOL:
