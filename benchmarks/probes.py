@@ -3,6 +3,9 @@
     python benchmarks/probes.py            # sample level, generated 6x6 level, dense GLG (~minutes)
     python benchmarks/probes.py --quick    # sample level + generated 3x3 level, no dense GLG
 
+Generated levels: ``levelgen -r NxN -s 0 --local-grids 0.5`` (lights static, props in
+local grids, one global volume).
+
 Levels are baked with ``bake_scene(read_stage(path), BakeSettings.from_preset('draft'))``;
 figures come from its ProbeBake (``stats['probes']``: t_build = placement + tets +
 visibility, t_light = direct + gather + coupling). The dense case re-runs `bake_probes`
@@ -105,6 +108,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="sample level + 3x3 generated level only")
     ap.add_argument("--dense-min", type=float, default=0.25, help="minSpacing of the dense GLG case")
     ap.add_argument("--queries", type=int, default=100_000)
+    ap.add_argument("--llg-spacing", type=float, default=0.5, help="levelgen --local-grids spacing (m)")
     args = ap.parse_args(argv)
 
     from uberbake.bake.pipeline import bake_scene
@@ -124,8 +128,10 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         gen = os.path.join(tmp, "gen.usda")
         size = "3x3" if args.quick else "6x6"
-        subprocess.run([sys.executable, "-m", "uberbake.levelgen", gen, "-r", size], check=True,
-                       stdout=subprocess.DEVNULL)
+        # every light static (-s 0): this benchmark times the probes, not the light sets;
+        # props in local grids (--local-grids) so the generated level has LLG probes too
+        subprocess.run([sys.executable, "-m", "uberbake.levelgen", gen, "-r", size, "-s", "0",
+                        "--local-grids", str(args.llg_spacing)], check=True, stdout=subprocess.DEVNULL)
         levels = [("sample level.usda", os.path.join(ROOT, "stages", "level", "level.usda")),
                   (f"generated {size}", gen)]
         for name, path in levels:

@@ -246,10 +246,10 @@ def main(argv=None) -> int:
     ap.add_argument("--set-rooms", default="6x6")
     ap.add_argument("--sets", default="0,8,32,132", help="set counts (0 = all lights static: the reference)")
     ap.add_argument("--estate-rooms", default="12x12")
-    ap.add_argument("--estate-tpm", type=float, default=9.8)
+    ap.add_argument("--estate-tpm", type=float, default=10.9)
     ap.add_argument("--estate-samples", type=int, default=16)
     ap.add_argument("--estate-sets", type=int, default=132)
-    ap.add_argument("--estate-llg", type=float, default=0.5,
+    ap.add_argument("--estate-llg", type=float, default=0.6,
                     help="local-grid spacing (m) around the ESTATE props (levelgen --local-grids); 0 = none")
     ap.add_argument("--timeout", type=float, default=2400.0, help="ESTATE bake timeout (s)")
     ap.add_argument("--skip-estate", action="store_true")
