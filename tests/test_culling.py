@@ -70,3 +70,23 @@ def test_distant_and_dome_lights_are_unbounded(tmp_path):
     tracer = RayTracer(scene.tri_vertices)
     assert light_reach(replace(scene.lights[0], kind="distant"), tracer) is None
     assert light_reach(scene.lights[0], tracer, n_rays=0) is None
+
+
+def test_buried_origins_do_not_blow_up_the_reach_box():
+    """An origin nudged under the floor it stands on (a prop's bottom face) sees only back
+    faces; its rays are left out, so they cannot stretch the box along the level's underside."""
+    from scene_builders import box, quad
+
+    from uberbake.bake.culling import reach_box
+
+    rp, rt = box((-5.0, -5.0, 0.0), (5.0, 5.0, 3.0))          # a closed room, faces inward:
+    bp, bt = quad(400.0, 400.0, -0.5)                         # flip the outward box; a wide
+    tv = np.concatenate([rp[rt][:, ::-1], bp[bt][:, ::-1]])   # underside below it, facing -z
+    tracer = RayTracer(tv)
+    above = np.array([[0.0, 0.0, 1.0], [1.0, -1.0, 0.5]])
+    below = np.array([[0.0, 0.0, -1e-4], [-1.0, 1.0, -1e-4]])
+    lo, hi, _ = reach_box(tracer, np.concatenate([above, below]), (0.0, 0.0, 0.5), 0.5, 8192)
+    assert np.all(hi[:2] < 8.0) and np.all(lo[:2] > -8.0)    # the floor (+ growth) only
+    # the scenario bites: the buried origins alone (all buried, so kept) reach far under the floor
+    lo3, hi3, _ = reach_box(tracer, below, (0.0, 0.0, 0.0), 0.5, 8192)
+    assert np.max(hi3[:2]) > 50.0

@@ -39,6 +39,8 @@ def reach_box(tracer, origins: np.ndarray, centre, radius: float, n_rays: int = 
 
     Rays leave the origins (cycled) along a Fibonacci sphere of ``n_rays`` directions
     (deterministic); the box holds their closest hits and the ball (centre, 2 radius),
+    leaving out the rays of buried origins (more than half of their hits on back faces,
+    unless every origin is buried),
     grown by 1.5 x (angular gap per origin) x the farthest hit, so surfaces between two
     neighbouring rays are inside. A surface seen only through a gap narrower than that
     angular gap can be missed (a grille). Returns (lo, hi, rays traced).
@@ -50,11 +52,18 @@ def reach_box(tracer, origins: np.ndarray, centre, radius: float, n_rays: int = 
     r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
     phi = _GOLDEN * i
     d = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-    o = origins[np.arange(n_rays) % k]
+    which = np.arange(n_rays) % k
+    o = origins[which]
     h = tracer.intersect(o, d)
     c = np.asarray(centre, np.float64)
     lo, hi = c - 2.0 * radius, c + 2.0 * radius
     ok = h.hit & np.isfinite(h.t)
+    # an origin buried in geometry (a prop's bottom face nudged under the floor it stands on)
+    # sees mostly back faces; its rays would wander under the level and blow the box up
+    back = ok & (np.einsum("ij,ij->i", d, h.ng.astype(np.float64)) > 0)
+    buried = np.bincount(which, back, k) > 0.5 * np.maximum(np.bincount(which, ok, k), 1)
+    if not buried.all():
+        ok &= ~buried[which]
     if ok.any():
         t = h.t[ok].astype(np.float64)
         p = o[ok] + t[:, None] * d[ok]

@@ -373,7 +373,7 @@ def _prop_spheres(scene, radiance, local_grids):
 
 #: rays and origins of each prop's reach box (`uberbake.bake.culling.reach_box`)
 _REACH_RAYS = 32768
-_REACH_ORIGINS = 32
+_REACH_ORIGINS = 8
 
 
 def _texel_correction_records(tracer, texels, spheres, k, root, sh_order, omega_min, radiance):
