@@ -398,7 +398,7 @@ def _texel_correction_records(tracer, texels, spheres, k, root, sh_order, omega_
         mask, c, r, origins = sph
         # only texels in the box the prop's surface can see (its room, through openings):
         # without it every texel of a level paired with every prop (O(texels x props))
-        box = reach_box(tracer, origins, c, r, _REACH_RAYS)
+        box = reach_box(tracer, origins, c, 0.0, _REACH_RAYS)   # no ball: the prop group spans a room
         rays += box[2]
         near = valid & in_box(pos, box)
         v = c - pos
