@@ -108,7 +108,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="sample level + 3x3 generated level only")
     ap.add_argument("--dense-min", type=float, default=0.25, help="minSpacing of the dense GLG case")
     ap.add_argument("--queries", type=int, default=100_000)
-    ap.add_argument("--llg-spacing", type=float, default=0.5, help="levelgen --local-grids spacing (m)")
+    ap.add_argument("--llg-spacing", type=float, default=0.5, help="levelgen --local-grids spacing (m); 0 = props lightmapped, no LLG")
     args = ap.parse_args(argv)
 
     from uberbake.bake.pipeline import bake_scene
@@ -130,8 +130,9 @@ def main(argv=None):
         size = "3x3" if args.quick else "6x6"
         # every light static (-s 0): this benchmark times the probes, not the light sets;
         # props in local grids (--local-grids) so the generated level has LLG probes too
-        subprocess.run([sys.executable, "-m", "uberbake.levelgen", gen, "-r", size, "-s", "0",
-                        "--local-grids", str(args.llg_spacing)], check=True, stdout=subprocess.DEVNULL)
+        lg = ["--local-grids", str(args.llg_spacing)] if args.llg_spacing > 0 else []
+        subprocess.run([sys.executable, "-m", "uberbake.levelgen", gen, "-r", size, "-s", "0", *lg],
+                       check=True, stdout=subprocess.DEVNULL)
         levels = [("sample level.usda", os.path.join(ROOT, "stages", "level", "level.usda")),
                   (f"generated {size}", gen)]
         for name, path in levels:
