@@ -400,28 +400,32 @@ def _texel_correction_records(tracer, texels, spheres, k, root, sh_order, omega_
         # without it every texel of a level paired with every prop (O(texels x props))
         box = reach_box(tracer, origins, c, 0.0, _REACH_RAYS)   # no ball: the prop group spans a room
         rays += box[2]
-        near = valid & in_box(pos, box)
-        v = c - pos
+        # every per-texel quantity below is computed on the texels in the box only (a pass over
+        # the level's texels per prop group would be O(texels x props) again)
+        nid = np.flatnonzero(valid & in_box(pos, box))
+        v = c - pos[nid]
         dist = np.linalg.norm(v, axis=1)
-        facing = near & ((v * gnm).sum(1) > -r)
+        facing = (v * gnm[nid]).sum(1) > -r
         inside = dist <= r * (1.0 + 1e-9)
         s2 = np.where(inside, 1.0, (r / np.maximum(dist, 1e-300)) ** 2)
         cos_max = np.where(inside, 0.0, np.sqrt(np.maximum(0.0, 1.0 - s2)))
         omc = np.where(inside, 1.0, s2 / (1.0 + cos_max))
         omega = 2.0 * np.pi * omc
-        sel = np.flatnonzero(facing & (omega >= omega_min))
+        loc = np.flatnonzero(facing & (omega >= omega_min))
+        sel = nid[loc]
         pairs += sel.size
-        axis = np.where(inside[:, None], gnm, v / np.maximum(dist, 1e-300)[:, None])
+        axis = np.where(inside[:, None], gnm[nid], v / np.maximum(dist, 1e-300)[:, None])
         step = max(RNG_BLOCK, RNG_BLOCK * (_CHUNK_RAYS // (k * RNG_BLOCK)))
         for s in range(0, sel.size, step):
             ids = sel[s:s + step]
+            li = loc[s:s + step]
             u = np.empty((ids.size, k, 2))
             for b in range(0, ids.size, RNG_BLOCK):
                 brng = np.random.default_rng(np.random.SeedSequence(root, spawn_key=(g, (s + b) // RNG_BLOCK)))
                 u[b:b + RNG_BLOCK] = stratified_2d(min(RNG_BLOCK, ids.size - b), k, brng)
-            dl, pdf = uniform_cone(u, cos_max[ids][:, None], one_minus_cos_max=omc[ids][:, None])
-            t_, b_ = frame_from_normal(axis[ids])
-            a = axis[ids]
+            dl, pdf = uniform_cone(u, cos_max[li][:, None], one_minus_cos_max=omc[li][:, None])
+            t_, b_ = frame_from_normal(axis[li])
+            a = axis[li]
             d = (dl[..., 0:1] * t_[:, None] + dl[..., 1:2] * b_[:, None] + dl[..., 2:3] * a[:, None])
             above = np.einsum("nkj,nj->nk", d, gnm[ids]) > 0
             cos = np.maximum(np.einsum("nkj,nj->nk", d, nrm[ids]), 0.0)
