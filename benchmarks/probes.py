@@ -3,7 +3,7 @@
     python benchmarks/probes.py            # sample level, generated 6x6 level, dense GLG (~minutes)
     python benchmarks/probes.py --quick    # sample level + generated 3x3 level, no dense GLG
 
-Generated levels: ``levelgen -r NxN -s 0 --local-grids 0.5`` (lights static, props in
+Generated levels: ``levelgen -r NxN -s 0 -d 0 --local-grids 0.5`` (lights static, props in
 local grids, one global volume).
 
 Levels are baked with ``bake_scene(read_stage(path), BakeSettings.from_preset('draft'))``;
@@ -131,7 +131,8 @@ def main(argv=None):
         # every light static (-s 0): this benchmark times the probes, not the light sets;
         # props in local grids (--local-grids) so the generated level has LLG probes too
         lg = ["--local-grids", str(args.llg_spacing)] if args.llg_spacing > 0 else []
-        subprocess.run([sys.executable, "-m", "uberbake.levelgen", gen, "-r", size, "-s", "0", *lg],
+        # no doors (-d 0): a 6x6 level has 60, each a door bake of its own (not what this measures)
+        subprocess.run([sys.executable, "-m", "uberbake.levelgen", gen, "-r", size, "-s", "0", "-d", "0", *lg],
                        check=True, stdout=subprocess.DEVNULL)
         levels = [("sample level.usda", os.path.join(ROOT, "stages", "level", "level.usda")),
                   (f"generated {size}", gen)]
