@@ -16,8 +16,9 @@ a fresh subprocess runs ``bake_stage`` and reports:
     bake ray time = wall time of the ray kernels ``transport.build_transport`` (gather
                     sampling, trace, hit -> texel mapping, emission/sky terms, operator
                     assembly) and ``direct.direct_light`` (light sampling, shadow rays,
-                    accumulation), on ``raytrace.ray_threads()`` threads, spill writes
-                    included;
+                    accumulation), on ``raytrace.ray_threads()`` threads, less the
+                    benchmark's own spill writes (their time / threads: they hold one
+                    lock, so at least that much wall time went to them);
     raw time      = wall time of the replayed intersect/occluded calls of those kernels,
                     on the same ``ray_threads()`` threads;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
@@ -123,6 +124,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
             if n == 0:
                 return out
             if kern["depth"]:
+                ts = time.perf_counter()
                 arrs = [np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)]
                 if tfar is not None:
                     arrs.append(np.ascontiguousarray(np.broadcast_to(np.asarray(tfar, np.float32), (n,))))
@@ -130,6 +132,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
                     for a_ in arrs:
                         a_.tofile(spill)
                     records.append((self, name, n, tfar is not None, kern["name"]))
+                    kern["spill"] += time.perf_counter() - ts
                 return out
             t = time.perf_counter()
             fn(self, o, d, tfar)
@@ -177,7 +180,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
 
     # The ray kernels, timed wherever they run (transport, direct, light sets, probes):
     # the pipeline imports them at call time, so patching the module attributes is enough.
-    kern = {"depth": 0, "name": None, "rays": {}, "raw": {}, "wall": {}}
+    kern = {"depth": 0, "name": None, "rays": {}, "raw": {}, "wall": {}, "spill": 0.0, "spilled": {}}
 
     def timed(mod, fname, key):
         fn = getattr(mod, fname)
@@ -185,12 +188,17 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
         def wrapper(*a, **k):
             if kern["depth"]:
                 return fn(*a, **k)
-            kern["depth"], kern["name"] = 1, key
+            kern["depth"], kern["name"], kern["spill"] = 1, key, 0.0
             t = time.perf_counter()
             try:
                 return fn(*a, **k)
             finally:
-                kern["wall"][key] = kern["wall"].get(key, 0.0) + time.perf_counter() - t
+                # the benchmark's own spill writes are not the bake's work: they are taken out
+                # of the kernel's wall time, divided by the threads (they run under one lock, so
+                # the kernel lost at least that much wall time to them; never more is removed)
+                spill = kern["spill"] / max(rt.ray_threads(), 1)
+                kern["wall"][key] = kern["wall"].get(key, 0.0) + time.perf_counter() - t - spill
+                kern["spilled"][key] = kern["spilled"].get(key, 0.0) + spill
                 kern["depth"] = 0
                 replay_recorded()
         setattr(mod, fname, wrapper)
@@ -229,7 +237,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
         res["tracemalloc_peak"] = int(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
     res["kernel"] = {k: dict(rays=kern["rays"].get(k, 0), raw_s=kern["raw"].get(k, 0.0),
-                             bake_s=kern["wall"][k]) for k in kern["wall"]}
+                             bake_s=kern["wall"][k], spill_s=kern["spilled"].get(k, 0.0)) for k in kern["wall"]}
     res["threads"] = rt.ray_threads()
     res["stage_s"] = {k: v - raw.get(k, 0.0) for k, v in wall.items() if k != "other"}
     res["other_s"] = wall.get("other", 0.0) - raw.get("other", 0.0)

@@ -353,6 +353,76 @@ def test_sampler_matches_sampling_module():
     np.testing.assert_allclose(c1, (d0 * nrm[:, None]).sum(-1), atol=2e-6)
 
 
+def _splitmix64(seed, i):
+    """Output i of SplitMix64 (Steele et al. 2014) in plain Python integers: the reference."""
+    M = (1 << 64) - 1
+    z = (int(seed) + (int(i) + 1) * 0x9E3779B97F4A7C15) & M
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & M
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & M
+    return ((z ^ (z >> 31)) >> 11) * 2.0 ** -53
+
+
+def test_gather_kernel_matches_sampling_module():
+    # the compiled ray generator: SplitMix64 uniforms jittered on stratified_2d's grid, mapped by
+    # the mixture of sampling.mixture_hemisphere, weights cos/pdf/N and Y/pdf/N; the given-uniform
+    # (Latin hypercube) path maps the same uniforms to the same rays
+    from uberbake.bake.gather_kernels import gather_rays, uniform
+    from uberbake.encode.sh import sh_basis
+    from uberbake.sampling import mixture_hemisphere, to_world
+    n, k, root, first = 12, 64, 123456789, 1000
+    assert [uniform(np.uint64(root), c) for c in (0, 1, 77)] == [_splitmix64(root, c) for c in (0, 1, 77)]
+    nrm = np.random.default_rng(0).normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    j = np.arange(k)
+    u = np.empty((n, k, 2))
+    for i in range(n):
+        c = ((first + i) * k + j) * 2
+        u[i, :, 0] = (j // 8 + np.array([_splitmix64(root, x) for x in c])) / 8
+        u[i, :, 1] = (j % 8 + np.array([_splitmix64(root, x + 1) for x in c])) / 8
+    loc, pdf = mixture_hemisphere(u, 0.75)
+    want = to_world(loc, nrm[:, None, :])
+    outs = []
+    for ga, ug in ((8, np.zeros((0, 0, 2))), (0, u)):
+        d = np.empty((n * k, 3), np.float32)
+        o = np.empty((n * k, 3), np.float32)
+        tf = np.empty(n * k, np.float32)
+        w = np.empty((n, 10, k), np.float32)
+        kept = gather_rays(np.uint64(root), first, ga, 8, ug, nrm, nrm.astype(np.float32),
+                           np.ones((n, 3), np.float32), np.zeros(n, bool), 0.75, 2, d, o, tf, w)
+        assert kept == n * k and (o == 1).all() and (tf > 1e30).all()
+        np.testing.assert_allclose(d.reshape(n, k, 3), want, atol=3e-6)
+        cos = (want * nrm[:, None]).sum(-1)
+        np.testing.assert_allclose(w[:, 0], cos / pdf / k, rtol=2e-5, atol=1e-7)
+        Y = np.moveaxis(sh_basis(want, 2), -1, 1)
+        np.testing.assert_allclose(w[:, 1:], Y / pdf[:, None] / k, rtol=2e-4, atol=2e-6)
+        outs.append((d, w))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
+@pytest.mark.parametrize("k", [64, 12, 7, 2])
+def test_dense_terms_kernel_matches_numpy(k):
+    # per-receiver sums of the emission/sky rays and their stratification contrasts, compiled,
+    # against the dense numpy formulation (w @ L and error.strata_contrasts)
+    from uberbake.bake.error import contrast_plan, strata_contrasts
+    from uberbake.bake.gather_kernels import dense_terms
+    rng = np.random.default_rng(k)
+    n, C = 9, 5
+    w = rng.normal(size=(n, C, k)).astype(np.float32)
+    rays = np.flatnonzero(rng.random(n * k) < 0.4)
+    L = rng.random((rays.size, 3)).astype(np.float32)
+    blocks, signs, _ = contrast_plan(k)
+    out = np.zeros((n, C, 3))
+    con = np.zeros((n, blocks.shape[0], 3), np.float32)
+    dense_terms(w, rays, L, blocks, signs, out, con)
+    Lf = np.zeros((n * k, 3))
+    Lf[rays] = L
+    Lf = Lf.reshape(n, k, 3)
+    np.testing.assert_allclose(out, np.matmul(w.astype(np.float64), Lf), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(con, strata_contrasts(Lf * (k * w[:, 0].astype(np.float64))[..., None], k),
+                               rtol=1e-5, atol=1e-5)
+
+
 def test_apply_matches_materialised_matrices(furnace):
     scene, atlas, texels, tr = furnace
     L = np.random.default_rng(2).random((texels.n, 3))
@@ -422,35 +492,76 @@ def test_footprint_rescue_and_lost():
     assert status[0] == 1 and valid[cols[0, 0]]
 
 
-def test_packed_table_and_fill_path_match_planar_lookup():
-    # the packed one-row-per-triangle gather and build_transport's in-place fill path must give
-    # exactly what the planar tables give, including rescued, lost and unmapped hits
+def _reference_footprint(lk, tri, u, v, fill=-1):
+    """The footprint rules written as plain numpy (the implementation before the compiled kernel)."""
+    T = lk.n_triangles
+    ts = np.where(tri >= 0, tri, T)
+    f = lk._ftab[ts]
+    ax, ay, e1x, e1y, e2x, e2y, wmax, hmax = (f[:, k] for k in range(8))
+    off, stride, height, mapped = lk._off[ts], lk._stride[ts], lk._height[ts], lk._mapped[ts]
+    gx = np.clip(ax + u * e1x + v * e2x, -0.5, wmax)
+    gy = np.clip(ay + u * e1y + v * e2y, -0.5, hmax)
+    x0, y0 = np.floor(gx), np.floor(gy)
+    fx, fy = gx - x0, gy - y0
+    idx = off + (y0.astype(np.int64) + 1) * stride + (x0.astype(np.int64) + 1)
+    cols = np.stack([lk._flat[idx], lk._flat[idx + 1], lk._flat[idx + stride], lk._flat[idx + stride + 1]], 1)
+    w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1).astype(np.float32)
+    w *= cols >= 0
+    s = w[:, 0] + w[:, 1] + w[:, 2] + w[:, 3]
+    good = s > 1e-12
+    w /= np.where(good, s, np.float32(1.0))[:, None]
+    cols = np.where(w <= 0.0, fill, cols)
+    status = np.where(mapped, np.where(good, 0, 2), 3).astype(np.int8)
+    cols[~mapped] = fill
+    w[~mapped] = 0
+    r = lk.search_radius
+    for i in np.flatnonzero(mapped & ~good):        # nearest texel, first minimum in row-major order
+        px, py = np.float64(gx[i] + np.float32(0.5)), np.float64(gy[i] + np.float32(0.5))
+        best, bc = np.inf, -1
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                xi, yi = int(np.floor(px)) + dx, int(np.floor(py)) + dy
+                if 0 <= xi < stride[i] - 2 and 0 <= yi < height[i]:
+                    c = lk._flat[off[i] + (yi + 1) * stride[i] + xi + 1]
+                    d2 = (xi + 0.5 - px) ** 2 + (yi + 0.5 - py) ** 2
+                    if c >= 0 and d2 < best:
+                        best, bc = d2, c
+        cols[i, 0], w[i, 0], status[i] = (bc, 1.0, 1) if bc >= 0 else (fill, 0.0, 2)
+    return cols, w, status
+
+
+def test_compiled_footprint_matches_numpy_rules():
+    # the compiled footprint kernel must give exactly what the rules give in plain numpy,
+    # including rescued, lost and unmapped hits, on both the -1 and the fill-column paths
     R = 6
     scene, atlas, texels = make_box(R, missing=(5,))
     m = texels.index_maps[0].copy()
     m[2:4, 2:4] = -1                                   # a hole: rescues and losses near it
     tex = dataclasses.replace(texels, index_maps=(m,) + tuple(texels.index_maps[1:]))
     lk = TexelLookup(atlas, tex)
-    assert lk._packed is not None
     rng = np.random.default_rng(5)
-    n = 50_000
+    n = 20_000
     tri = rng.integers(-1, scene.n_triangles, n)
     u = rng.random(n).astype(np.float32)
     v = (rng.random(n) * (1 - u)).astype(np.float32)
     got = lk.footprint(tri, u, v)
-    planar = TexelLookup(atlas, tex)
-    planar._packed = None
-    want = planar.footprint(tri, u, v)
+    want = _reference_footprint(lk, tri, u, v)
     for g, w_ in zip(got, want):
         np.testing.assert_array_equal(g, w_)
     assert set(np.unique(want[2]).tolist()) >= {0, 1, 3}
-    cols = np.empty((n, 4), np.int32)
-    w = np.empty((n, 4), np.float32)
-    status = np.empty(n, np.int8)
-    lk._footprint_into(tri.astype(np.int64), u, v, cols, w, status, tex.n)
-    np.testing.assert_array_equal(cols, np.where(want[0] >= 0, want[0], tex.n))
-    np.testing.assert_array_equal(w, want[1])
-    np.testing.assert_array_equal(status, want[2])
+    lk0 = TexelLookup(atlas, tex, search_radius=0)    # no search: the hole's hits are lost
+    got0, want0 = lk0.footprint(tri, u, v), _reference_footprint(lk0, tri, u, v)
+    for g, w_ in zip(got0, want0):
+        np.testing.assert_array_equal(g, w_)
+    assert 2 in want0[2]
+    for dtype in (np.int32, np.int64):                 # build_transport's fill path, both tap widths
+        cols = np.empty((n, 4), dtype)
+        w = np.empty((n, 4), np.float32)
+        status = np.empty(n, np.int8)
+        lk._footprint_into(tri.astype(np.int64), u, v, cols, w, status, tex.n)
+        np.testing.assert_array_equal(cols, np.where(want[0] >= 0, want[0], tex.n))
+        np.testing.assert_array_equal(w, want[1])
+        np.testing.assert_array_equal(status, want[2])
 
 
 # -- throughput -------------------------------------------------------------------------------------

@@ -47,11 +47,18 @@ Rules (counted in ``Transport.stats``):
   non-empty texel within ``search_radius`` pixels takes weight 1 (``rescued``),
   otherwise the hit reflects nothing (``lost``).
 
-Determinism: the caller's ``rng`` is asked for one 63-bit root seed; receivers
-are grouped into fixed blocks of ``RNG_BLOCK`` receivers and block b draws its
-directions from ``SeedSequence(root, spawn_key=(b,))``. Results are therefore
-bit-identical for a given seed whatever ``chunk_receivers`` is, and any block
-range can be baked as an independent task.
+Determinism: the caller's ``rng`` is asked for one 63-bit root seed. The uniforms of
+gather ray j of receiver i are outputs ``(i * n_rays + j) * 2 + d`` of SplitMix64 seeded
+with it (``gather_kernels.uniform``, computed where they are used), jittered on the a x b
+grid of ``sampling.stratified_2d``; sample counts without a near-square grid use its Latin
+hypercube, drawn per block of ``RNG_BLOCK`` receivers from ``SeedSequence(root,
+spawn_key=(b,))``. Results are therefore bit-identical for a given seed whatever
+``chunk_receivers`` or the thread count is, and any receiver range can be baked as an
+independent task.
+
+The per-ray work on either side of the Embree call (ray generation and operator weights,
+front-face test, hit -> texel footprint) is compiled (``uberbake.bake.gather_kernels``):
+one pass per ray, no temporaries (docs/bake-benchmark.md has the before/after).
 """
 from __future__ import annotations
 
@@ -62,15 +69,16 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from uberbake.bake.error import contrast_plan, strata_contrasts
-from uberbake.encode.sh import n_coeffs, sh_basis
+from uberbake.bake.error import contrast_plan
+from uberbake.encode.sh import n_coeffs
+from uberbake.bake.gather_kernels import dense_terms, footprints, front_hits, gather_rays
 from uberbake.raytrace import ordered_map
-from uberbake.sampling import frame_from_normal, stratified_2d
+from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
-RNG_BLOCK = 256          # receivers per random stream
+RNG_BLOCK = 256          # receivers per random stream (Latin-hypercube sample counts)
+_NO_UNIFORMS = np.zeros((0, 0, 2))
 _GATHER_RAYS = 1 << 20   # rays per block when applying the operator (bounds transient memory)
 _CHUNK_RAYS = 1 << 18     # default rays per traced batch
-_FOOTPRINT_BLOCK = 1 << 16  # hits mapped per piece (temporaries stay in cache)
 
 __all__ = ["Transport", "BounceResult", "TexelLookup", "build_transport", "solve_bounces",
            "project_sh", "RNG_BLOCK"]
@@ -226,7 +234,8 @@ class TexelLookup:
 
     Every page is stored with a one-pixel border of empty pixels, so the four
     taps need no bounds test; per triangle one float row (corner 0 - 0.5, edge
-    vectors, page size) and one int row (flat offset, padded stride) are gathered.
+    vectors, page size) and its page's flat offset, padded stride and height are
+    read by the compiled ``gather_kernels.footprints``.
     """
 
     def __init__(self, atlas, texels, *, search_radius: int = 2):
@@ -249,12 +258,11 @@ class TexelLookup:
         ok = flat >= 0
         ok[ok] = valid[flat[ok]]
         self._flat = np.where(ok, flat, -1).astype(np.int32)
-        self._idx_dtype = np.int32 if flat.size < 2**31 - 8 else np.int64
         tri_page = np.asarray(atlas.tri_page, dtype=np.int64)
         uv = np.asarray(atlas.tri_uv_px, dtype=np.float32).reshape(-1, 3, 2)
         T = tri_page.shape[0]
         ftab = np.zeros((T + 1, 8), np.float32)
-        itab = np.zeros((T + 1, 2), np.int64)
+        itab = np.zeros((T + 1, 4), np.int64)
         itab[:, 0] = dummy
         itab[:, 1] = 2
         mapped = tri_page >= 0
@@ -268,25 +276,14 @@ class TexelLookup:
             ftab[:T][mapped, 6:8] = sz - 0.5
             itab[:T][mapped, 0] = np.asarray(offs, np.int64)[pg]
             itab[:T][mapped, 1] = np.asarray(strides, np.int64)[pg]
+            itab[:T][mapped, 2] = np.asarray([h for _, h in sizes], np.int64)[pg]
         ftab[T, 6:8] = -0.5
         ftab[:T][~mapped, 6:8] = -0.5     # clamps every unmapped hit onto the dummy block
         self._ftab = ftab
-        self._fcols = tuple(np.ascontiguousarray(ftab[:, k]) for k in range(8))
-        # one 48-byte row per triangle (8 float32 + offset, stride, mapped as int32 bits):
-        # a hit costs one row gather instead of 11 gathers from planar tables
-        self._packed = None
-        if self._idx_dtype == np.int32:
-            pk = np.zeros((T + 1, 12), np.int32)
-            pk[:, :8] = ftab.view(np.int32)
-            pk[:, 8] = itab[:, 0]
-            pk[:, 9] = itab[:, 1]
-            pk[:T, 10] = mapped
-            self._packed = pk
-        self._off = itab[:, 0].astype(self._idx_dtype)
-        self._stride = itab[:, 1].astype(self._idx_dtype)
         self._mapped = np.append(mapped, False)
-        self._page_off = np.asarray(offs + [dummy], np.int64)
-        self._page_h = np.asarray([h for _, h in sizes] + [0], np.int64)
+        itab[:, 3] = self._mapped
+        self._itab = itab                 # one 32-byte row per triangle: offset, stride, height, mapped
+        self._off, self._stride, self._height = itab[:, 0], itab[:, 1], itab[:, 2]
         self.n_triangles = T
         self.search_radius = int(search_radius)
         self.n_texels = int(texels.n)
@@ -317,76 +314,11 @@ class TexelLookup:
         return cols, w, status
 
     def _footprint_into(self, tri, u, v, cols, w, status, fill: int) -> None:
-        """``footprint`` written into caller arrays; taps without weight get column ``fill``."""
-        u = np.asarray(u, np.float32)
-        v = np.asarray(v, np.float32)
-        m = tri.shape[0]
-        for a in range(0, m, _FOOTPRINT_BLOCK):      # cache-sized pieces
-            b = min(m, a + _FOOTPRINT_BLOCK)
-            self._footprint(tri[a:b], u[a:b], v[a:b], cols[a:b], w[a:b], status[a:b], fill)
-
-    def _footprint(self, tri, u, v, cols, w, status, fill=-1):
-        ts = np.where(tri >= 0, tri, self.n_triangles)
-        if self._packed is not None:
-            row = np.take(self._packed, ts, axis=0)                  # (m, 12) one gather
-            f = row[:, :8].view(np.float32)
-            ax, ay, e1x, e1y, e2x, e2y, wmax, hmax = (f[:, k] for k in range(8))
-            off, stride = row[:, 8], row[:, 9]
-            mapped = row[:, 10].astype(bool)
-        else:
-            ax, ay, e1x, e1y, e2x, e2y, wmax, hmax = (np.take(c, ts) for c in self._fcols)
-            off = np.take(self._off, ts)
-            stride = np.take(self._stride, ts)
-            mapped = np.take(self._mapped, ts)
-        gx = np.clip(ax + u * e1x + v * e2x, -0.5, wmax)
-        gy = np.clip(ay + u * e1y + v * e2y, -0.5, hmax)
-        x0 = np.floor(gx)
-        y0 = np.floor(gy)
-        fx = gx - x0
-        fy = gy - y0
-        idx = off + (y0.astype(self._idx_dtype) + 1) * stride + (x0.astype(self._idx_dtype) + 1)
-        flat = self._flat
-        cols[:, 0] = np.take(flat, idx)
-        cols[:, 1] = np.take(flat, idx + 1)
-        idx += stride
-        cols[:, 2] = np.take(flat, idx)
-        cols[:, 3] = np.take(flat, idx + 1)
-        gx1 = 1.0 - fx
-        gy1 = 1.0 - fy
-        w[:, 0] = gx1 * gy1
-        w[:, 1] = fx * gy1
-        w[:, 2] = gx1 * fy
-        w[:, 3] = fx * fy
-        np.multiply(w, cols >= 0, out=w)               # empty pixels weigh nothing
-        s = w[:, 0] + w[:, 1] + w[:, 2] + w[:, 3]
-        good = s > 1e-12
-        w /= np.where(good, s, np.float32(1.0))[:, None]
-        np.copyto(cols, np.int32(fill) if fill >= 0 else -1, where=w <= 0.0)
-        status[:] = np.where(mapped, np.where(good, 0, 2), 3)
-        bad = np.flatnonzero(mapped & ~good)
-        if bad.size and self.search_radius > 0:
-            c, found = self._nearest(off[bad], stride[bad], gx[bad] + 0.5, gy[bad] + 0.5)
-            cols[bad, 0] = np.where(found, c, fill)
-            w[bad, 0] = np.where(found, 1.0, 0.0)
-            status[bad] = np.where(found, 1, 2)
-
-    def _nearest(self, off, stride, px, py):
-        r = self.search_radius
-        d = np.arange(-r, r + 1)
-        dx, dy = [a.ravel() for a in np.meshgrid(d, d)]
-        xi = np.floor(px).astype(np.int64)[:, None] + dx[None, :]
-        yi = np.floor(py).astype(np.int64)[:, None] + dy[None, :]
-        page = np.searchsorted(self._page_off, off, side="right") - 1
-        width = (stride - 2).astype(np.int64)[:, None]
-        height = self._page_h[page][:, None]
-        inside = (xi >= 0) & (yi >= 0) & (xi < width) & (yi < height)
-        idx = off.astype(np.int64)[:, None] + (yi + 1) * stride[:, None] + (xi + 1)
-        c = np.where(inside, self._flat[np.where(inside, idx, 0)], -1)
-        d2 = (xi + 0.5 - px[:, None]) ** 2 + (yi + 0.5 - py[:, None]) ** 2
-        d2 = np.where(c >= 0, d2, np.inf)
-        j = np.argmin(d2, axis=1)
-        rows = np.arange(c.shape[0])
-        return c[rows, j], np.isfinite(d2[rows, j])
+        """``footprint`` written into caller arrays; taps without weight get column ``fill``
+        (one compiled pass: ``gather_kernels.footprints``)."""
+        footprints(np.ascontiguousarray(tri, np.int64), np.ascontiguousarray(u, np.float32),
+                   np.ascontiguousarray(v, np.float32), self._ftab, self._itab, self._flat,
+                   self.search_radius, int(fill), cols, w, status)
 
 
 # -- sampling ------------------------------------------------------------------------------
@@ -483,7 +415,6 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     lookup = TexelLookup(atlas, texels)
     emis = _tri_emission(scene)
     emissive_any = bool(emis.any())
-    T = lookup.n_triangles
     root = int(rng.integers(0, 2**63 - 1))
     if chunk_receivers is None:
         chunk_receivers = max(1, _CHUNK_RAYS // N)
@@ -491,6 +422,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     # receivers whose shading normal leaves the geometric hemisphere need the horizon test
     no_geo = ~(np.abs(gnm).sum(1) > 0)
     tilted = ~no_geo & ((nrm * gnm).sum(1) < 1.0 - 1e-6)
+    gnm32 = gnm.astype(np.float32)
+    grid = _grid_shape(N)                 # stratified_2d's a x b cells (None: Latin hypercube)
+    f_cos = float(np.clip(cosine_fraction, 0.0, 1.0))
 
     n_all = n * N
     big = n_all * 4 >= 2**31
@@ -501,7 +435,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     emission_SH = np.zeros((n, nc, 3))
     sky_E = np.zeros((n, 3))
     sky_SH = np.zeros((n, nc, 3))
-    n_blocks = contrast_plan(N)[0].shape[0]
+    con_blocks, con_signs, _ = contrast_plan(N)
+    n_blocks = con_blocks.shape[0]
+    emissive_tri = emis.any(axis=1)
     emission_con = np.zeros((n, n_blocks, 3), np.float32) if emissive_any else None
     sky_con = np.zeros((n, n_blocks, 3), np.float32) if sky is not None else None
     st = dict(traced=0, hits=0, escaped=0, back_face=0, unmapped=0, rescued=0, lost=0, below_horizon=0,
@@ -516,85 +452,58 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         nr = s1 - s0
         cst = dict.fromkeys(stat_keys, 0)
         t0 = time.perf_counter()
-        dirs = np.empty((nr, N, 3), np.float32)
-        cos = np.empty((nr, N), np.float32)
-        pdf = np.empty((nr, N), np.float32)
-        for b0 in range(s0, s1, RNG_BLOCK):
-            b1 = min(s1, b0 + RNG_BLOCK)
-            brng = np.random.default_rng(np.random.SeedSequence(root, spawn_key=(b0 // RNG_BLOCK,)))
-            dirs[b0 - s0:b1 - s0], cos[b0 - s0:b1 - s0], pdf[b0 - s0:b1 - s0] = \
-                _gather_dirs(nrm[b0:b1], N, brng, cosine_fraction)
-        inv = np.float32(1.0 / N) / pdf
-        tfar = None
-        above = None
-        if tilted[s0:s1].any():
-            g32 = gnm[s0:s1].astype(np.float32)
-            above = (np.einsum("rkj,rj->rk", dirs, g32) > 0) | ~tilted[s0:s1, None]
-            inv = np.where(above, inv, np.float32(0.0))
-            tfar = np.where(above.ravel(), np.float32(np.finfo(np.float32).max / 4), np.float32(0.0))
+        u_given = _NO_UNIFORMS
+        if not grid:                      # Latin hypercube (N has no near-square factors)
+            u_given = np.empty((nr, N, 2), np.float64)
+            for b0 in range(s0, s1, RNG_BLOCK):
+                b1 = min(s1, b0 + RNG_BLOCK)
+                brng = np.random.default_rng(np.random.SeedSequence(root, spawn_key=(b0 // RNG_BLOCK,)))
+                u_given[b0 - s0:b1 - s0] = stratified_2d(b1 - b0, N, brng)
+        dflat = np.empty((nr * N, 3), np.float32)
+        org = np.empty((nr * N, 3), np.float32)
+        tfar = np.empty(nr * N, np.float32)
         w = ray_w[s0:s1]
-        np.multiply(cos, inv, out=w[:, 0])
-        if sh_order == 1:
-            w[:, 1] = np.float32(0.282095) * inv
-            y1 = np.float32(0.488603) * inv
-            np.multiply(dirs[..., 1], y1, out=w[:, 2])
-            np.multiply(dirs[..., 2], y1, out=w[:, 3])
-            np.multiply(dirs[..., 0], y1, out=w[:, 4])
-        else:
-            w[:, 1:] = np.moveaxis(sh_basis(dirs, sh_order), -1, 1) * inv[:, None, :]
-        if not np.isfinite(w).all():          # checked while the chunk is in cache
-            np.nan_to_num(w, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        org = np.repeat(tracer.offset(pos[s0:s1], gnm[s0:s1]).astype(np.float32), N, axis=0)
-        dflat = dirs.reshape(-1, 3)
+        org_pos = tracer.offset(pos[s0:s1], gnm[s0:s1]).astype(np.float32)
+        n_traced = int(gather_rays(np.uint64(root), s0, grid[0] if grid else 0, grid[1] if grid else 1, u_given,
+                                   nrm[s0:s1], gnm32[s0:s1], org_pos, tilted[s0:s1], f_cos, sh_order,
+                                   dflat, org, tfar, w))
         t1 = time.perf_counter()
         hits = tracer.intersect(org, dflat, tfar)
         t2 = time.perf_counter()
         del org
 
-        tri = hits.tri
-        hit = tri >= 0
-        front = hit & (np.einsum("rj,rj->r", dflat, hits.ng) < 0)
-        n_traced = nr * N if above is None else int(above.sum())
-        n_hit = int(hit.sum())
-        n_front = int(front.sum())
+        tri_s = np.empty(nr * N, np.int64)
+        miss = np.empty(nr * N, np.int64)
+        n_hit, n_front, n_miss = front_hits(hits.tri, dflat, hits.ng, tfar, tri_s, miss)
         cst["traced"] = n_traced
         cst["hits"] = n_hit
         cst["escaped"] = n_traced - n_hit
         cst["back_face"] = n_hit - n_front
         cst["below_horizon"] = nr * N - n_traced
-        tri_s = np.where(front, tri, -1)
         a, b = s0 * N, s1 * N
         status = np.empty(nr * N, np.int8)
-        if taps.dtype == np.int32:
-            lookup._footprint_into(tri_s, hits.u, hits.v, taps[a:b], tap_w[a:b], status, n_tex)
-        else:
-            c4, w4, status = lookup.footprint(tri_s, hits.u, hits.v)
-            taps[a:b] = np.where(c4 >= 0, c4, n_tex)
-            tap_w[a:b] = w4
-            del c4, w4
+        lookup._footprint_into(tri_s, hits.u, hits.v, taps[a:b], tap_w[a:b], status, n_tex)
         if n_front:
             cnt = np.bincount(status, minlength=4)
             cst["unmapped"] = int(cnt[3]) - (nr * N - n_front)     # non-front rays are status 3
             cst["rescued"] = int(cnt[1])
             cst["lost"] = int(cnt[2])
         del status
-        # dense terms: emission at front hits, sky at misses
+        # dense terms: emission at front hits, sky at misses (summed per receiver, compiled)
         if emissive_any and n_front:
-            Le = emis[np.where(front, tri, T)].reshape(nr, N, 3)
-            res = np.matmul(w, Le)
-            emission_E[s0:s1] = res[:, 0]
-            emission_SH[s0:s1] = res[:, 1:]
-            emission_con[s0:s1] = strata_contrasts(Le * (np.float32(N) * w[:, 0])[..., None], N)
-        if sky is not None:
-            miss = ~hit if above is None else (~hit & above.ravel())
-            mi = np.flatnonzero(miss)
-            if mi.size:
-                Ls = np.zeros((nr * N, 3), np.float32)
-                Ls[mi] = np.asarray(sky(dflat[mi]), np.float32).reshape(-1, 3)
-                res = np.matmul(w, Ls.reshape(nr, N, 3))
-                sky_E[s0:s1] = res[:, 0]
-                sky_SH[s0:s1] = res[:, 1:]
-                sky_con[s0:s1] = strata_contrasts(Ls.reshape(nr, N, 3) * (np.float32(N) * w[:, 0])[..., None], N)
+            ei = np.flatnonzero(emissive_tri[tri_s])              # tri_s -1 reads row T: not emissive
+            if ei.size:
+                acc = np.zeros((nr, C, 3))
+                dense_terms(w, ei, emis[tri_s[ei]], con_blocks, con_signs, acc, emission_con[s0:s1])
+                emission_E[s0:s1] = acc[:, 0]
+                emission_SH[s0:s1] = acc[:, 1:]
+        if sky is not None and n_miss:
+            mi = miss[:n_miss]
+            acc = np.zeros((nr, C, 3))
+            Ls = np.ascontiguousarray(sky(dflat[mi]), np.float32).reshape(-1, 3)
+            dense_terms(w, mi, Ls, con_blocks, con_signs, acc, sky_con[s0:s1])
+            sky_E[s0:s1] = acc[:, 0]
+            sky_SH[s0:s1] = acc[:, 1:]
         t3 = time.perf_counter()
         cst["t_sample"] = t1 - t0
         cst["t_trace"] = t2 - t1

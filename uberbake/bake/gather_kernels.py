@@ -1,0 +1,300 @@
+"""Compiled kernels on either side of the gather rays' Embree call (``transport.build_transport``).
+
+* :func:`gather_rays` turns stratified uniforms into the rays of a chunk of receivers
+  (defensive cosine/uniform mixture around the shading normal, geometric-horizon cull),
+  their per-ray operator weights (``cos/pdf/N``, ``Y_c/pdf/N``) and origins, in one pass.
+* :func:`footprints` maps the hits to their bilinear texel taps (the rules of
+  ``transport.TexelLookup``: empty or invalid pixels dropped and the rest renormalised,
+  the nearest texel within a radius when none is left), in one pass.
+
+Both are plain loops compiled by numba (``uberbake.jit``): no temporaries, each output
+written once. They are deterministic and work on any slice of rays independently, so
+the chunking and the thread count never change a result.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
+from uberbake.jit import kernel
+
+__all__ = ["uniform", "gather_rays", "front_hits", "footprints", "dense_terms"]
+
+_FAR = np.float32(np.finfo(np.float32).max / 4)
+_C00, _C1 = np.float32(Y00), np.float32(Y1)
+_C2XY, _C20, _C22 = np.float32(Y2_XY), np.float32(Y20), np.float32(Y22)
+_ONE_MINUS = np.nextafter(1.0, 0.0)
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_TO_UNIT = 2.0 ** -53
+
+
+@kernel
+def uniform(root, counter):
+    """A float64 uniform in [0, 1): output ``counter`` of SplitMix64 seeded with ``root``
+    (Steele et al. 2014; the mix of ``root + (counter + 1) * golden``), so any uniform of a
+    stream is computed on its own and the chunking of receivers never changes it."""
+    z = np.uint64(root) + (np.uint64(counter) + np.uint64(1)) * _GOLDEN
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    z = z ^ (z >> _S31)
+    return np.float64(z >> _S11) * _TO_UNIT
+
+
+@kernel
+def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted, f, sh_order, dirs, org, tfar, w):
+    """Rays and operator weights of ``n`` receivers with ``k`` gather rays each.
+
+    root : uint64 seed of the stream; first : global index of receiver 0 of this chunk.
+    grid_a, grid_b : with ``grid_a > 0`` the k = a x b samples of a receiver are jittered
+        on the a x b grid of ``sampling.stratified_2d`` (sample j in cell (j // b, j % b)),
+        the jitter of sample j of receiver ``first + i`` in dimension d being
+        ``uniform(root, ((first + i) * k + j) * 2 + d)``; with ``grid_a == 0`` the
+        stratified uniforms are given in ``u_given`` (n, k, 2) float64 (Latin hypercube).
+    nrm : (n, 3) float64 unit shading normals (rays sample the hemisphere around them).
+    gnm : (n, 3) float32 geometric normals (horizon test of ``tilted`` receivers).
+    org_pos : (n, 3) float32 ray origins (already offset off the surface).
+    tilted : (n,) bool receivers whose shading normal leaves the geometric hemisphere:
+        their rays below the geometric horizon get tfar 0 and zero weights.
+    f : cosine share of the mixture pdf ``f cos/pi + (1 - f)/(2 pi)``.
+    sh_order : 1 or 2.
+    Outputs: dirs (n * k, 3) float32, org (n * k, 3) float32, tfar (n * k,) float32,
+    w (n, 1 + nc, k) float32 = [cos/pdf/k, Y_0/pdf/k, ...] (non-finite -> 0).
+    Returns the number of rays kept (above the horizon).
+    """
+    n, k = nrm.shape[0], dirs.shape[0] // max(nrm.shape[0], 1)
+    inv_k = np.float32(1.0 / k)
+    pdf_cos = np.float32(f / np.pi)
+    pdf_uni = np.float32((1.0 - f) / (2.0 * np.pi))
+    f_div = max(f, 1e-300)
+    g_div = max(1.0 - f, 1e-300)
+    kept = 0
+    for i in range(n):
+        nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        sign = 1.0 if nz >= 0.0 else -1.0
+        a = -1.0 / (sign + nz)
+        b_ = nx * ny * a
+        tx, ty, tz = np.float32(1.0 + sign * nx * nx * a), np.float32(sign * b_), np.float32(-sign * nx)
+        bx, by, bz = np.float32(b_), np.float32(sign + ny * ny * a), np.float32(-ny)
+        nx32, ny32, nz32 = np.float32(nx), np.float32(ny), np.float32(nz)
+        tl = tilted[i]
+        p = 0                              # cell (p, q) = (j // b, j % b), without divisions
+        q = -1
+        for j in range(k):
+            q += 1
+            if q == grid_b:
+                q = 0
+                p += 1
+            if grid_a > 0:
+                c = ((first + i) * k + j) * 2
+                u0 = min((p + uniform(root, c)) / grid_a, _ONE_MINUS)
+                u1 = min((q + uniform(root, c + 1)) / grid_b, _ONE_MINUS)
+            else:
+                u0 = u_given[i, j, 0]
+                u1 = u_given[i, j, 1]
+            if u0 < f:
+                ua = np.float32(min(u0 / f_div, _ONE_MINUS))
+                z = np.float32(math.sqrt(np.float32(1.0) - ua))
+                r = np.float32(math.sqrt(ua))
+            else:
+                ua = np.float32(min((u0 - f) / g_div, _ONE_MINUS))
+                z = ua
+                r = np.float32(math.sqrt(max(np.float32(0.0), np.float32(1.0) - ua * ua)))
+            phi = np.float32(2.0 * np.pi * u1)
+            x = r * np.float32(math.cos(phi))
+            y = r * np.float32(math.sin(phi))
+            dx = x * tx + y * bx + z * nx32
+            dy = x * ty + y * by + z * ny32
+            dz = x * tz + y * bz + z * nz32
+            r_ = i * k + j
+            dirs[r_, 0] = dx
+            dirs[r_, 1] = dy
+            dirs[r_, 2] = dz
+            org[r_, 0] = org_pos[i, 0]
+            org[r_, 1] = org_pos[i, 1]
+            org[r_, 2] = org_pos[i, 2]
+            inv = inv_k / (pdf_cos * z + pdf_uni)
+            far = _FAR
+            if tl and dx * gnm[i, 0] + dy * gnm[i, 1] + dz * gnm[i, 2] <= np.float32(0.0):
+                inv = np.float32(0.0)
+                far = np.float32(0.0)
+            else:
+                kept += 1
+            tfar[r_] = far
+            if not (abs(inv) < np.inf):
+                inv = np.float32(0.0)
+            w[i, 0, j] = z * inv
+            w[i, 1, j] = _C00 * inv
+            y1 = _C1 * inv
+            w[i, 2, j] = dy * y1
+            w[i, 3, j] = dz * y1
+            w[i, 4, j] = dx * y1
+            if sh_order >= 2:
+                w[i, 5, j] = _C2XY * dx * dy * inv
+                w[i, 6, j] = _C2XY * dy * dz * inv
+                w[i, 7, j] = _C20 * (np.float32(3.0) * dz * dz - np.float32(1.0)) * inv
+                w[i, 8, j] = _C2XY * dx * dz * inv
+                w[i, 9, j] = _C22 * (dx * dx - dy * dy) * inv
+    return kept
+
+
+@kernel
+def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
+    """Bilinear texel taps of hits (``transport.TexelLookup`` rules).
+
+    tri : (m,) int64 triangle index, -1 = no surface (miss, back face); u, v (m,) float32
+        barycentrics of corners 1 and 2.
+    ftab : (T + 1, 8) float32 per triangle [corner 0 px - 0.5 (2), edge 1 (2), edge 2 (2),
+        page size - 0.5 (2)]; itab (T + 1, 4) int64 per triangle [flat offset of its padded
+        page, padded row stride, page height, mapped (0/1)] (two cache lines per hit, not
+        five); flat (P,) int32 padded pages of texel indices (-1 empty or invalid).
+    radius : pixels searched for the nearest texel when no tap is left (0 = none).
+    fill : column written for taps without weight.
+    Outputs: cols (m, 4) int, w (m, 4) float32 (summing to 1 over the taps, 0 where none),
+    status (m,) int8: 0 bilinear, 1 rescued, 2 lost, 3 no lightmapped surface.
+    """
+    m = tri.shape[0]
+    T = ftab.shape[0] - 1
+    half = np.float32(0.5)
+    one = np.float32(1.0)
+    for r in range(m):
+        t = tri[r]
+        if t < 0:
+            t = T
+        if itab[t, 3] == 0:
+            for c in range(4):
+                cols[r, c] = fill
+                w[r, c] = np.float32(0.0)
+            status[r] = 3
+            continue
+        uu, vv = u[r], v[r]
+        gx = min(max(ftab[t, 0] + uu * ftab[t, 2] + vv * ftab[t, 4], -half), ftab[t, 6])
+        gy = min(max(ftab[t, 1] + uu * ftab[t, 3] + vv * ftab[t, 5], -half), ftab[t, 7])
+        x0 = math.floor(gx)
+        y0 = math.floor(gy)
+        fx = gx - np.float32(x0)
+        fy = gy - np.float32(y0)
+        base = itab[t, 0]
+        st = itab[t, 1]
+        idx = base + (int(y0) + 1) * st + (int(x0) + 1)
+        c0, c1, c2, c3 = flat[idx], flat[idx + 1], flat[idx + st], flat[idx + st + 1]
+        gx1 = one - fx
+        gy1 = one - fy
+        w0 = gx1 * gy1 if c0 >= 0 else np.float32(0.0)
+        w1 = fx * gy1 if c1 >= 0 else np.float32(0.0)
+        w2 = gx1 * fy if c2 >= 0 else np.float32(0.0)
+        w3 = fx * fy if c3 >= 0 else np.float32(0.0)
+        s = w0 + w1 + w2 + w3
+        good = s > np.float32(1e-12)
+        if good:
+            w0, w1, w2, w3 = w0 / s, w1 / s, w2 / s, w3 / s
+            status[r] = 0
+        else:
+            status[r] = 2
+        w[r, 0], w[r, 1], w[r, 2], w[r, 3] = w0, w1, w2, w3
+        cols[r, 0] = c0 if w0 > 0.0 else fill
+        cols[r, 1] = c1 if w1 > 0.0 else fill
+        cols[r, 2] = c2 if w2 > 0.0 else fill
+        cols[r, 3] = c3 if w3 > 0.0 else fill
+        if good or radius <= 0:
+            continue
+        # nearest non-empty texel within `radius` pixels (first minimum in row-major order)
+        px = np.float64(gx + half)
+        py = np.float64(gy + half)
+        bx = int(math.floor(gx + half))
+        by = int(math.floor(gy + half))
+        wid = st - 2
+        hgt = itab[t, 2]
+        best = np.inf
+        bc = -1
+        for dy in range(-radius, radius + 1):
+            yi = by + dy
+            for dx in range(-radius, radius + 1):
+                xi = bx + dx
+                if xi < 0 or yi < 0 or xi >= wid or yi >= hgt:
+                    continue
+                c = flat[base + (yi + 1) * st + (xi + 1)]
+                if c < 0:
+                    continue
+                d2 = (xi + 0.5 - px) ** 2 + (yi + 0.5 - py) ** 2
+                if d2 < best:
+                    best = d2
+                    bc = c
+        if bc >= 0:
+            cols[r, 0] = bc
+            w[r, 0] = np.float32(1.0)
+            status[r] = 1
+        else:
+            cols[r, 0] = fill
+            w[r, 0] = np.float32(0.0)
+
+
+@kernel
+def front_hits(tri, dirs, ng, tfar, out, miss):
+    """Keep front-face hits: ``out[r] = tri[r]`` where the ray hit a triangle from its front
+    (dot(dir, ng) < 0), else -1; list the traced rays that escaped.
+
+    tri (m,) int64 (-1 = miss), dirs (m, 3) float32, ng (m, 3) float32 unnormalised geometric
+    normals, tfar (m,) float32 (0 = not traced: below the horizon). Outputs out (m,) int64 and
+    miss (m,) int64, whose first n_miss entries are the escaped rays in ascending order.
+    Returns (hits, front hits, n_miss)."""
+    n_hit = 0
+    n_front = 0
+    n_miss = 0
+    for r in range(tri.shape[0]):
+        t = tri[r]
+        o = -1
+        if t >= 0:
+            n_hit += 1
+            if dirs[r, 0] * ng[r, 0] + dirs[r, 1] * ng[r, 1] + dirs[r, 2] * ng[r, 2] < np.float32(0.0):
+                n_front += 1
+                o = t
+        elif tfar[r] > np.float32(0.0):
+            miss[n_miss] = r
+            n_miss += 1
+        out[r] = o
+    return n_hit, n_front, n_miss
+
+
+@kernel
+def dense_terms(w, rays, L, blocks, signs, out, con):
+    """Add the gather rays' dense radiance terms (emission at hits, sky at misses) to receivers.
+
+    w : (n, C, k) float32 per-ray operator weights (``gather_rays``); rays : (m,) int64 flat
+    ray indices (receiver * k + ray) that carry radiance, ascending; L : (m, 3) float32 their
+    radiance. blocks : (n_blocks, g) int64 and signs (g,) float64 from
+    ``error.contrast_plan(k)``. Adds ``sum_j w[i, c, j] L_j`` to out (n, C, 3) float64 and the
+    block contrasts of ``k w[i, 0, j] L_j`` (the per-ray irradiance estimates) to con
+    (n, n_blocks, 3) float32 (skipped when con has no blocks).
+    """
+    n, C, k = w.shape
+    nb = con.shape[1]
+    g = blocks.shape[1] if nb else 0
+    x = np.zeros((k, 3), np.float64)
+    r = 0
+    m = rays.shape[0]
+    while r < m:
+        i = rays[r] // k
+        base = i * k
+        end = base + k
+        x[:] = 0.0
+        while r < m and rays[r] < end:
+            j = rays[r] - base
+            for ch in range(3):
+                Lv = np.float64(L[r, ch])
+                for c in range(C):
+                    out[i, c, ch] += np.float64(w[i, c, j]) * Lv
+                x[j, ch] = np.float64(w[i, 0, j]) * k * Lv
+            r += 1
+        for b in range(nb):
+            for ch in range(3):
+                s = 0.0
+                for t in range(g):
+                    s += signs[t] * x[blocks[b, t], ch]
+                con[i, b, ch] += np.float32(s)
