@@ -123,3 +123,54 @@ def test_locate_walk_fallback_on_nonconvex_mesh():
     assert np.array_equal(tet >= 0, truth)
     assert (~truth).sum() > 50 and truth.sum() > 300
     _check(q, pts, tets, tet, bary)
+
+
+def test_convex_mesh_skips_fallback_with_the_same_answer():
+    # a Delaunay mesh fills its hull: walks that leave it are outside (no fallback search);
+    # the answers equal the fallback path's, and a mesh with a notch is not taken as convex
+    rng = np.random.default_rng(8)
+    pts = rng.normal(size=(400, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)       # a ball: its box corners are outside
+    pts *= rng.random((400, 1)) ** (1 / 3)
+    tets = Delaunay(pts).simplices.astype(np.int32)
+    loc = TetLocator(pts, tets)
+    assert loc.convex
+    q = rng.random((3000, 3)) * 2.0 - 1.0                   # about half outside the hull
+    calls = []
+    orig = TetLocator._search
+    TetLocator._search = lambda self, *a, **k: calls.append(1) or orig(self, *a, **k)
+    try:
+        tet, bary = loc.locate(q)
+        assert not calls
+        slow = TetLocator(pts, tets)
+        slow._convex = False                                 # force the fallback path
+        tet_s, bary_s = slow.locate(q)
+        assert calls
+    finally:
+        TetLocator._search = orig
+    assert 0.2 < (tet < 0).mean() < 0.9
+    np.testing.assert_array_equal(tet >= 0, tet_s >= 0)
+    _check(q, pts, tets, tet, bary)
+    c = pts[tets].mean(1)
+    assert not TetLocator(pts, tets[~((c[:, 0] > 0.5) & (c[:, 1] > 0.5))]).convex
+
+
+def test_fallback_search_bounds_its_candidates():
+    # the brute-force search holds at most `budget` candidates at once (a coarse mesh has a
+    # large bounding radius): a tiny budget gives the same answer as an unbounded one
+    pts, tets, _ = _mesh(300, seed=9)
+    c = pts[tets].mean(1)
+    tets = tets[~((c[:, 0] > 0.5) & (c[:, 1] > 0.5))]
+    rng = np.random.default_rng(10)
+    q = rng.random((400, 3))
+    idx = np.arange(len(q))
+    out = []
+    for budget in (1 << 30, 64):
+        loc = TetLocator(pts, tets)
+        tet = np.full(len(q), -1, np.int64)
+        bary = np.zeros((len(q), 4))
+        loc._search(q, idx, tet, bary, 1e-9, 4096, budget=budget)
+        out.append((tet, bary))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    assert (out[0][0] >= 0).sum() > 200

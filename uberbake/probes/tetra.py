@@ -151,6 +151,29 @@ class TetLocator:
         self._radius = (float(np.linalg.norm(corners - self._centroids[:, None], axis=2).max())
                         if len(corners) else 0.0)
         self._tree = None
+        self._convex = None
+
+    @property
+    def convex(self) -> bool:
+        """Whether the mesh fills its convex hull (a Delaunay mesh does; the GLG's default).
+
+        Then a walk that leaves through a boundary face has crossed a supporting plane of
+        the hull, so the point is outside and no fallback search is needed. Tested once:
+        the tets' total volume against the hull's (scipy ``ConvexHull``), rtol 1e-9.
+        """
+        if self._convex is None:
+            self._convex = False
+            if self.tets.shape[0]:
+                c = self._corners
+                vol = np.abs(np.einsum("ij,ij->i", np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]),
+                                       c[:, 3] - c[:, 0])).sum() / 6.0
+                try:
+                    from scipy.spatial import ConvexHull
+                    hull = float(ConvexHull(self.verts).volume)
+                except Exception:                     # flat or degenerate: not convex-usable
+                    hull = -1.0
+                self._convex = hull > 0 and abs(vol - hull) <= 1e-9 * hull
+        return self._convex
 
     @property
     def tree(self):
@@ -193,8 +216,13 @@ class TetLocator:
             if bad.any():
                 cur[bad] = self.tree.query(p[bad])[1]
         # -- vectorised walk: every unfinished point steps across its most negative face.
+        # In a mesh that fills its convex hull, walks that leave through the boundary are
+        # outside and walks that have not converged keep going (a visibility walk in a
+        # Delaunay mesh terminates), so no fallback search runs.
+        convex = self.convex
+        steps = max_steps * 16 if convex else max_steps
         active = np.arange(n)
-        for _ in range(max_steps + 1):
+        for _ in range(steps + 1):
             if active.size == 0:
                 break
             c = cur[active]
@@ -208,7 +236,7 @@ class TetLocator:
             keep = active[~done]
             cur[keep[~stuck]] = nxt[~stuck]
             active = keep[~stuck]
-        failed = np.flatnonzero(tet < 0)
+        failed = active if convex else np.flatnonzero(tet < 0)
         # -- fallback 1: the tets with the 16 nearest centroids (vectorised).
         if failed.size:
             lo, hi = self.verts.min(0), self.verts.max(0)
@@ -248,11 +276,19 @@ class TetLocator:
         self.last = np.where(tet >= 0, tet, cur).astype(np.int64)
         return tet.astype(np.int32), bary
 
-    def _search(self, p, idx, tet, bary, eps, chunk):
-        lists = self.tree.query_ball_point(p[idx], r=self._radius * (1 + 1e-9) + 1e-300)
-        for s in range(0, idx.size, chunk):
-            sub = idx[s:s + chunk]
-            cl = lists[s:s + chunk]
+    def _search(self, p, idx, tet, bary, eps, chunk, budget: int = 1 << 22):
+        """Brute force over the tets whose bounding sphere (largest radius) may hold the point.
+        Ball queries run per chunk of points, sized so that at most ``budget`` candidates are
+        held at once (a coarse mesh has a large radius and many candidates per point)."""
+        r = self._radius * (1 + 1e-9) + 1e-300
+        counts_all = self.tree.query_ball_point(p[idx], r=r, return_length=True)
+        s = 0
+        while s < idx.size:
+            csum = np.cumsum(counts_all[s:s + chunk])
+            e = s + max(1, int(np.searchsorted(csum, budget, side="right")))
+            sub = idx[s:e]
+            cl = self.tree.query_ball_point(p[sub], r=r)
+            s = e
             counts = np.fromiter((len(c) for c in cl), np.int64, len(cl))
             if counts.sum() == 0:
                 continue
