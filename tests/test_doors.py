@@ -92,8 +92,9 @@ def _leaf_box():
     return _quads(q)
 
 
-def two_rooms(*, open_door=False, pillar=False, emission=1.0, light_in_a=False):
-    """The test scene (see module docstring). ``open_door``: the leaf casts no shadow."""
+def two_rooms(*, open_door=False, pillar=False, emission=1.0, light_in_a=False, extra_meshes=(), extra_lights=()):
+    """The test scene (see module docstring). ``open_door``: the leaf casts no shadow.
+    ``extra_meshes`` / ``extra_lights`` are appended (after the leaf and the bulb)."""
     grey = material("/Looks/Grey", diffuse=(0.5, 0.5, 0.5))
     glow = material("/Looks/Glow", diffuse=(0.0, 0.0, 0.0), emissive=(emission, 0.8 * emission, 0.6 * emission))
     black = material("/Looks/Black", diffuse=(0.0, 0.0, 0.0))
@@ -117,6 +118,8 @@ def two_rooms(*, open_door=False, pillar=False, emission=1.0, light_in_a=False):
         m[3, :3] = (0.6, 1.0, 1.2)
         lights = (Light(path="/A/Bulb", kind="sphere", world_from_light=m, radiance=np.array([40.0, 40.0, 40.0]),
                         radius=0.05, direct="baked"),)
+    meshes += list(extra_meshes)
+    lights = tuple(lights) + tuple(extra_lights)
     scene = scene_from_meshes(meshes, materials=[grey, glow, black], lights=lights)
     door = Door(path="/Door", name="Door", leaf_meshes=(leaf_index,), opening_min=DOOR_LO.copy(),
                 opening_max=DOOR_HI.copy(), world_from_door=np.eye(4), opening_local_min=DOOR_LO.copy(),
@@ -383,3 +386,26 @@ def test_texel_areas_sum_to_the_lightmapped_surface(closed):
     wa = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     assert np.all(a > 0)
     np.testing.assert_allclose(a.sum(), wa[base.atlas.tri_page >= 0].sum(), rtol=1e-3)
+
+
+def test_door_bakes_only_the_lights_that_reach_its_opening():
+    # a light sealed in a far room cannot send light through the door: lights_reaching drops it
+    # (its reach box misses the opening), keeps the light of room A and every distant light
+    from uberbake.raytrace import RayTracer
+    from uberbake.scene import Light
+
+    far = make_mesh("/Far/Room", *_room(10.0, 12.0, None), material=0)
+    m = np.eye(4)
+    m[3, :3] = (11.0, 1.0, 1.0)
+    far_light = Light(path="/Far/Bulb", kind="sphere", world_from_light=m, radiance=np.array([9.0, 9.0, 9.0]),
+                      radius=0.05, direct="baked")
+    sun = Light(path="/Sun", kind="distant", world_from_light=np.eye(4), radiance=np.array([1.0, 1.0, 1.0]),
+                angle=0.5, direct="baked")
+    s2 = two_rooms(light_in_a=True, extra_meshes=[far], extra_lights=[far_light, sun])
+    tracer = RayTracer(s2.tri_vertices, diagonal=s2.diagonal)
+    base = DoorBase(tracer_closed=tracer, atlas=None, texels=None, transport=None, base_L_out=np.zeros((0, 3)))
+    assert base.lights_reaching(s2, (0, 1, 2), DOOR_LO, DOOR_HI) == [0, 2]
+    assert set(base.reach) == {0, 1, 2} and base.reach[2] is None
+    # the far light's box holds its own room only
+    lo, hi = base.reach[1][:2]
+    assert lo[0] > 9.0 and hi[0] < 13.0

@@ -109,6 +109,25 @@ class DoorBase:
     sky: Callable | None = None
     sky_stored: bool = True
     shadow_tracers: dict = field(default_factory=dict)
+    reach: dict = field(default_factory=dict, repr=False)   # light id -> culling.light_reach box
+
+    def lights_reaching(self, scene, ids, lo, hi) -> list:
+        """The lights of ``ids`` whose direct light can reach the box (lo, hi): those whose
+        reach box (``culling.light_reach`` on the closed tracer, cached per light) meets it.
+        Light can only pass a door through its opening, and a light whose rays do not reach
+        the opening's box (leaf included) cannot send light through it; distant lights are
+        never culled."""
+        from uberbake.bake.culling import light_reach
+
+        pad = 1e-3 * float(np.linalg.norm(np.asarray(hi) - np.asarray(lo))) + 1e-9
+        out = []
+        for li in ids:
+            if li not in self.reach:
+                self.reach[li] = light_reach(scene.lights[li], self.tracer_closed)
+            box = self.reach[li]
+            if box is None or bool(np.all((box[0] <= hi + pad) & (box[1] >= lo - pad))):
+                out.append(li)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -513,7 +532,7 @@ class _Clusters:
     flux: np.ndarray       # (K,) reflected luminance flux
 
 
-def _shoot_photons(scene, ds, base, faces, n_photons, rng, light_ids, n_light_samples):
+def _shoot_photons(scene, ds, base, faces, n_photons, rng, light_ids, n_light_samples, box):
     """Shadow photons from the opening: landing points and reflected flux.
 
     Returns (pos (m,3), normal (m,3), flux (m,) luminance, rays, flow) where flow is
@@ -546,10 +565,14 @@ def _shoot_photons(scene, ds, base, faces, n_photons, rng, light_ids, n_light_sa
         srcs_o.append(org[thr]); srcs_w.append(w[thr]); srcs_phi.append(phi)
     # base lights through the opening: one photon per origin and light, sent along
     # the direction from the light (a guide only: exact for small lights)
+    reaching = set(base.lights_reaching(scene, light_ids, *box))
     for li in light_ids:
         nrm = -nn[f]
+        seed = _seed(rng)                 # drawn for every light: culling keeps the others' streams
+        if li not in reaching:
+            continue
         E, _, r = _lights_through(scene, ds, base, [li], org, nrm, nrm, np.full(M, -1),
-                                  n_light_samples, _seed(rng), 0)
+                                  n_light_samples, seed, 0)
         rays += r
         lum = E @ LUMA
         j = np.flatnonzero(lum > 0)
@@ -1065,8 +1088,10 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
     t0 = time.perf_counter()
     args = (pos[recv1], nrm[recv1], tex.geo_normal[recv1].astype(np.float64), recv_mesh[recv1],
             int(settings.light_samples))
-    E_lb, H_lb, r1 = _lights_through(scene, ds, base, list(base.light_ids), *args, seeds[1], sh_order)
-    E_lr, _, r2 = _lights_through(scene, ds, base, list(base.runtime_light_ids), *args, seeds[1] + 1, sh_order)
+    E_lb, H_lb, r1 = _lights_through(scene, ds, base, base.lights_reaching(scene, base.light_ids, lo, hi),
+                                     *args, seeds[1], sh_order)
+    E_lr, _, r2 = _lights_through(scene, ds, base, base.lights_reaching(scene, base.runtime_light_ids, lo, hi),
+                                  *args, seeds[1] + 1, sh_order)
     st["rays_lights"] = r1 + r2
     st["t_lights"] = time.perf_counter() - t0
     E1_src = np.zeros((n_tex, 3))          # what door-lit texels reflect (incl. run-time direct)
@@ -1102,7 +1127,7 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
             M = int(n_photons) if n_photons is not None else max(1 << 14, 8 * max(int(recv1.size), 1))
             ppos, pn, pflux, r, flow = _shoot_photons(scene, ds, base, faces, M, prng,
                                                       tuple(base.light_ids) + tuple(base.runtime_light_ids),
-                                                      max(1, int(settings.light_samples) // 8))
+                                                      max(1, int(settings.light_samples) // 8), (lo, hi))
             pcl = _cluster(ppos, pn, pflux, cell)
             cl = pcl if guide_source == "photons" else _merge_clusters(pcl, rcl)
             st.update(rays_photons=r, n_photons_landed=int(ppos.shape[0]), photon_flow=flow,

@@ -431,7 +431,8 @@ def door_probes(scene, ctx: ProbeSetContext, door_index: int, door_base, *, texe
             sh[recv] += add
             rays += r
             z = np.zeros((recv.size, 3))
-            _, lsh, r = _lights_through(scene, ds, door_base, list(door_base.light_ids), pos[recv], z, z,
+            _, lsh, r = _lights_through(scene, ds, door_base, door_base.lights_reaching(scene, door_base.light_ids, lo, hi),
+                                        pos[recv], z, z,
                                         np.asarray(pb.receiver_mesh)[recv], int(ctx.settings.light_samples),
                                         seed_lights, 1)
             sh[recv] += lsh[:, :4]
