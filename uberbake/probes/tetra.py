@@ -220,31 +220,50 @@ class TetLocator:
         # outside and walks that have not converged keep going (a visibility walk in a
         # Delaunay mesh terminates), so no fallback search runs.
         convex = self.convex
-        steps = max_steps * 16 if convex else max_steps
+        steps = 2 * max_steps if convex else max_steps
         active = np.arange(n)
-        for _ in range(steps + 1):
+        unsure = []
+        walk_rng = None
+        for step in range(steps + 1):
             if active.size == 0:
                 break
             c = cur[active]
             w = self.bary(c, p[active])
             j = np.argmin(w, axis=1)
+            if step >= max_steps:
+                # still walking: the greedy rule can cycle among near-flat tets (scipy's
+                # Delaunay triangulates the cospherical probes of a regular grid with
+                # zero-volume tets); a random choice among the negative faces cannot (a
+                # stochastic walk ends with probability 1). Seeded: deterministic
+                if walk_rng is None:
+                    walk_rng = np.random.default_rng(0x7E7)
+                r = walk_rng.random(w.shape)
+                neg = r * (w < 0)
+                # a near-flat tet (weights >= 0, point off its plane) gives no direction:
+                # any face, at random
+                j = np.where(neg.max(1) > 0, np.argmax(neg, axis=1), np.argmax(r, axis=1))
             done = self.score(c, p[active], w) >= -eps
             tet[active[done]] = c[done]
             bary[active[done]] = w[done]
             nxt = self.neighbors[c[~done], j[~done]]
             stuck = nxt < 0                                    # left through the boundary
             keep = active[~done]
+            if convex:
+                # only a proper tet's face plane separates the point from the hull; leaving
+                # through a near-flat tet's face proves nothing: those points search
+                unsure.append(keep[stuck & self._flat[c[~done]]])
             cur[keep[~stuck]] = nxt[~stuck]
             active = keep[~stuck]
-        failed = active if convex else np.flatnonzero(tet < 0)
-        # -- fallback 1: the tets with the 16 nearest centroids (vectorised).
+        failed = np.concatenate([active] + unsure) if convex else np.flatnonzero(tet < 0)
+        # -- fallback 1: the tets with the 16, then the 128 nearest centroids (vectorised).
         if failed.size:
             lo, hi = self.verts.min(0), self.verts.max(0)
             pad = eps * max(float(np.abs(self.verts).max()), 1.0)
             inbox = np.all((p[failed] >= lo - pad) & (p[failed] <= hi + pad), axis=1)
             failed = failed[inbox]                             # outside the AABB: outside
-        if failed.size:
-            k = min(16, m)
+        for k in sorted({min(16, m), min(128, m)}):
+            if not failed.size:
+                break
             _, cand = self.tree.query(p[failed], k=k)
             cand = np.asarray(cand, np.int64).reshape(failed.size, k)
             pr = np.repeat(p[failed], k, axis=0)
@@ -276,33 +295,56 @@ class TetLocator:
         self.last = np.where(tet >= 0, tet, cur).astype(np.int64)
         return tet.astype(np.int32), bary
 
+    def _levels(self):
+        """Tets grouped by bounding radius (factors of 2), each group with a centroid k-d
+        tree and its largest radius: a ball query per group holds only the tets that can
+        contain the point, where one tree with the largest radius (metres for a coarse
+        GLG in open air) would return most of the mesh for every point."""
+        if getattr(self, "_level_trees", None) is None:
+            from scipy.spatial import cKDTree
+            c = self._corners
+            rad = np.linalg.norm(c - self._centroids[:, None], axis=2).max(1)
+            r0 = max(float(np.median(rad)), 1e-300)
+            lvl = np.maximum(np.ceil(np.log2(np.maximum(rad, 1e-300) / r0)), 0).astype(np.int64)
+            self._level_trees = []
+            for L in np.unique(lvl):
+                ids = np.flatnonzero(lvl == L)
+                self._level_trees.append((ids, cKDTree(self._centroids[ids]), float(rad[ids].max())))
+        return self._level_trees
+
     def _search(self, p, idx, tet, bary, eps, chunk, budget: int = 1 << 22):
-        """Brute force over the tets whose bounding sphere (largest radius) may hold the point.
-        Ball queries run per chunk of points, sized so that at most ``budget`` candidates are
-        held at once (a coarse mesh has a large radius and many candidates per point)."""
-        r = self._radius * (1 + 1e-9) + 1e-300
-        counts_all = self.tree.query_ball_point(p[idx], r=r, return_length=True)
-        s = 0
-        while s < idx.size:
-            csum = np.cumsum(counts_all[s:s + chunk])
-            e = s + max(1, int(np.searchsorted(csum, budget, side="right")))
-            sub = idx[s:e]
-            cl = self.tree.query_ball_point(p[sub], r=r)
-            s = e
-            counts = np.fromiter((len(c) for c in cl), np.int64, len(cl))
-            if counts.sum() == 0:
-                continue
-            cand = np.concatenate([np.asarray(c, np.int64) for c in cl])
-            owner = np.repeat(np.arange(sub.size), counts)
-            w = self.bary(cand, p[sub[owner]])
-            score = self.score(cand, p[sub[owner]], w)
-            # best (least negative) candidate per point
-            order = np.lexsort((-score, owner))
-            first = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
-            good = score[first] >= -eps
-            tgt = sub[owner[first[good]]]
-            tet[tgt] = cand[first[good]]
-            bary[tgt] = w[first[good]]
+        """Brute force over the tets whose bounding sphere may hold the point (per radius
+        group, see `_levels`). Ball queries run per chunk of points, sized so that at most
+        ``budget`` candidates are held at once."""
+        best_s = np.full(idx.size, -np.inf)
+        for ids, tree, rmax in self._levels():
+            r = rmax * (1 + 1e-9) + 1e-300
+            counts_all = tree.query_ball_point(p[idx], r=r, return_length=True)
+            s = 0
+            while s < idx.size:
+                csum = np.cumsum(counts_all[s:s + chunk])
+                e = s + max(1, int(np.searchsorted(csum, budget, side="right")))
+                rows = np.arange(s, e)
+                s = e
+                if counts_all[rows].sum() == 0:
+                    continue
+                cl = tree.query_ball_point(p[idx[rows]], r=r)
+                counts = np.fromiter((len(c) for c in cl), np.int64, len(cl))
+                if counts.sum() == 0:
+                    continue
+                cand = ids[np.concatenate([np.asarray(c, np.int64) for c in cl])]
+                owner = np.repeat(np.arange(rows.size), counts)
+                pts = p[idx[rows[owner]]]
+                w = self.bary(cand, pts)
+                score = self.score(cand, pts, w)
+                # best (least negative) candidate per point, kept across the groups
+                order = np.lexsort((-score, owner))
+                first = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+                o = rows[owner[first]]
+                better = (score[first] >= -eps) & (score[first] > best_s[o])
+                best_s[o[better]] = score[first[better]]
+                tet[idx[o[better]]] = cand[first[better]]
+                bary[idx[o[better]]] = w[first[better]]
 
 
 def locate(points: np.ndarray, verts: np.ndarray, tets: np.ndarray, neighbors: np.ndarray | None = None,
