@@ -18,7 +18,10 @@ a fresh subprocess runs ``bake_stage`` and reports:
                     assembly) and ``direct.direct_light`` (light sampling, shadow rays,
                     accumulation), on ``raytrace.ray_threads()`` threads, less the
                     benchmark's own spill writes (their time / threads: they hold one
-                    lock, so at least that much wall time went to them);
+                    lock, so at least that much wall time went to them); the compiled
+                    kernels are loaded first by an untimed draft bake of the Cornell
+                    box (a one-time cost per process, like the BVH build; its time is
+                    in the JSON as ``warmup_s``);
     raw time      = wall time of the replayed intersect/occluded calls of those kernels,
                     on the same ``ray_threads()`` threads;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
@@ -75,6 +78,14 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     import uberbake.raytrace as rt
     from uberbake.bake import direct, pipeline, transport, texels, unwrap  # noqa: F401
     from uberbake.usd_io import read, write  # noqa: F401
+
+    # The compiled kernels load from numba's on-disk cache on their first call in a
+    # process (compiled on the first run on a machine): a one-time cost like Embree's BVH
+    # build, paid here by an untimed draft bake of the Cornell box before the measured one.
+    t_w = time.perf_counter()
+    pipeline.bake_stage(os.path.join(ROOT, "stages", "cornell_box.usda"),
+                        os.path.join(tempfile.mkdtemp(prefix="ubbench_warm_"), "warm.usda"), quality="draft")
+    warmup_s = time.perf_counter() - t_w
 
     # Time between two progress events is charged to one stage: the later event's stage
     # when it reports work done (done > 0), else the earlier event's stage while that one is
@@ -239,6 +250,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     res["kernel"] = {k: dict(rays=kern["rays"].get(k, 0), raw_s=kern["raw"].get(k, 0.0),
                              bake_s=kern["wall"][k], spill_s=kern["spilled"].get(k, 0.0)) for k in kern["wall"]}
     res["threads"] = rt.ray_threads()
+    res["warmup_s"] = warmup_s
     res["stage_s"] = {k: v - raw.get(k, 0.0) for k, v in wall.items() if k != "other"}
     res["other_s"] = wall.get("other", 0.0) - raw.get("other", 0.0)
     return res

@@ -311,66 +311,350 @@ def test_reproducible_chunked_and_finite():
     assert (a.E >= 0).all()
 
 
-def _reference_direct(light_, tracer, pts, nrm, k, rng, sh_order=1):
-    """The per-sample (bincount) estimator direct_light used before its dense rewrite."""
-    from uberbake import sampling
-    from uberbake.bake import direct as D
-
-    u = sampling.stratified_2d(pts.shape[0], k, rng)
-    wi, dist, L, pdf, valid, xl = D._SAMPLERS[light_.kind](light_, pts, u)
-    L = np.array(np.broadcast_to(L, wi.shape))
-    cos = (wi * nrm[:, None, :]).sum(-1)
-    active = valid & (pdf > 0) & (cos > 0) & (L.max(-1) > 0)
-    ri, si = np.nonzero(active)
-    o = tracer.offset(pts, nrm)[ri]
-    tfar = None
-    if xl is not None:
-        eps = 2.0 * tracer.epsilon(xl[ri, si]) + tracer.epsilon(o)
-        tfar = np.maximum(np.linalg.norm(xl[ri, si] - o, axis=-1) - eps, 0.0)
-    vis = ~tracer.occluded(o, wi[ri, si], tfar)
-    ri, si = ri[vis], si[vis]
-    w = L[ri, si] / pdf[ri, si][:, None] / k
-    c = np.maximum(cos[ri, si], 0.0)
-    Y = sh_basis(wi[ri, si], sh_order)
-    n = pts.shape[0]
-    E = np.stack([np.bincount(ri, w[:, ch] * c, minlength=n) for ch in range(3)], -1)
-    sh = np.stack([np.stack([np.bincount(ri, Y[:, j] * w[:, ch], minlength=n) for ch in range(3)], -1)
-                   for j in range(Y.shape[1])], 1)
-    return E, sh
+# -- the numpy reference: the samplers direct_light used before its compiled kernels ---------------
+# (uberbake/bake/direct_kernels.py must agree with these to rounding)
+from uberbake import sampling  # noqa: E402
+from uberbake.bake import direct as D  # noqa: E402
+from uberbake.bake.error import strata_variance  # noqa: E402
 
 
-@pytest.mark.parametrize("kind", ["sphere", "rect", "disk"])
-def test_dense_accumulation_matches_per_sample_reference(kind):
-    # a half-blocking slab between receivers and light: visibility varies per sample
-    slab = np.array([[[-3, 0.0, 0.5], [0, 0.0, 0.5], [0, 3.0, 0.5]], [[-3, 0.0, 0.5], [0, 3.0, 0.5], [-3, 3.0, 0.5]]])
-    tracer = RayTracer(slab)
-    extra = dict(radius=0.3) if kind in ("sphere", "disk") else dict(width=0.6, height=0.4)
-    lt = light(kind, frame((0.1, 0.2, 1.0)), 2.0, **extra)
-    rng = np.random.default_rng(4)
-    pts = np.column_stack([rng.uniform(-1, 1, 200), rng.uniform(-1, 1, 200), np.zeros(200)])
-    nrm = np.tile([0.0, 0.0, 1.0], (200, 1))
-    got = direct_light([lt], [0], tracer, pts, nrm, np.zeros(200, int), n_samples=16, rng=np.random.default_rng(7))
-    E, sh = _reference_direct(lt, tracer, pts, nrm, 16, np.random.default_rng(7))
-    assert 0 < (E[:, 0] > 0).mean() < 1                    # some receivers shadowed, some lit
-    np.testing.assert_allclose(got.E, E, rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(got.sh, sh, rtol=1e-10, atol=1e-14)
+def _ref_dot3(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-def test_fused_sphere_sampler_matches_sampling_module():
-    from uberbake import sampling
-    from uberbake.bake import direct as D
+def _ref_shaped_radiance(light, wi):
+    Le = D._light_radiance(light)
+    if float(light.shaping_cone_angle) >= 180.0 and float(light.shaping_focus) <= 0.0:
+        return np.broadcast_to(Le, wi.shape)
+    return Le * shaping_factor(light, -wi)
 
-    lt = light("sphere", frame((0.3, -0.2, 2.0)), 1.0, radius=0.4)
-    rng = np.random.default_rng(2)
-    p = rng.uniform(-1, 1, (50, 3))
-    u = sampling.stratified_2d(50, 8, rng)
-    wi, dist, L, pdf, valid, x = D._sample_sphere(lt, p, u)
-    dc = np.array([0.3, -0.2, 2.0]) - p
+
+def _area_to_solid(p, x, n_light, area_pdf):
+    """Convert area samples x (m,k,3) with unit normals to (wi, dist, pdf, cos_l)."""
+    d = x - p[:, None, :]
+    dist = np.sqrt(_ref_dot3(d, d))
+    wi = d / np.where(dist > 0, dist, 1.0)[..., None]
+    cos_l = -_ref_dot3(wi, n_light)         # cosine at the light between its normal and -wi
+    ok = (cos_l > 1e-12) & (dist > 0)
+    pdf = np.where(ok, area_pdf * dist * dist / np.where(ok, cos_l, 1.0), 0.0)
+    return wi, dist, pdf, ok
+
+
+def _sample_rect(light, p, u):
+    m3, o = D._frame(light)
+    ex = m3[0] * float(light.width)
+    ey = m3[1] * float(light.height)
+    s = o - 0.5 * ex - 0.5 * ey
+    nz = np.cross(ex, ey)
+    area = float(np.linalg.norm(nz))
+    if area <= 0:
+        return None
+    n_emit = nz / area
+    if np.dot(n_emit, -m3[2]) < 0:
+        n_emit = -n_emit
+    m, k = u.shape[:2]
+    front = (p - o) @ n_emit > 0                       # receivers on the emitting side
+    wi = np.zeros((m, k, 3))
+    dist = np.zeros((m, k))
+    pdf = np.zeros((m, k))
+    ok = np.zeros((m, k), bool)
+    x = np.zeros((m, k, 3))
+    use = np.zeros(m, bool)
+    ortho = abs(np.dot(ex, ey)) <= 1e-9 * np.linalg.norm(ex) * np.linalg.norm(ey)
+    idx = np.flatnonzero(front)
+    if ortho and idx.size:
+        xs, pdf_s, omega = D._spherical_rect(p[idx], s, ex, ey, u[idx])
+        good = omega > D._MIN_SPHERICAL_RECT
+        gi = idx[good]
+        use[gi] = True
+        d = xs[good] - p[gi][:, None, :]
+        dd = np.linalg.norm(d, axis=-1)
+        wi[gi] = d / np.where(dd > 0, dd, 1.0)[..., None]
+        dist[gi] = dd
+        pdf[gi] = pdf_s[good][:, None]
+        ok[gi] = dd > 0
+        x[gi] = xs[good]
+    ai = np.flatnonzero(front & ~use)                   # area sampling (tiny or sheared)
+    if ai.size:
+        xa = s + u[ai, :, 0:1] * ex + u[ai, :, 1:2] * ey
+        wi[ai], dist[ai], pdf[ai], ok[ai] = _area_to_solid(p[ai], xa, n_emit, 1.0 / area)
+        x[ai] = xa
+    L = _ref_shaped_radiance(light, wi)
+    return wi, dist, L, pdf, ok, x
+
+
+def _sample_disk(light, p, u):
+    m3, o = D._frame(light)
+    r = float(light.radius)
+    nz = np.cross(m3[0], m3[1])
+    jac = float(np.linalg.norm(nz))
+    area = np.pi * r * r * jac
+    if area <= 0:
+        return None
+    n_emit = nz / jac
+    if np.dot(n_emit, -m3[2]) < 0:
+        n_emit = -n_emit
+    front = (p - o) @ n_emit > 0
+    q = sampling.concentric_disk(u) * r
+    x = o + q[..., 0:1] * m3[0] + q[..., 1:2] * m3[1]
+    wi, dist, pdf, ok = _area_to_solid(p, x, n_emit, 1.0 / area)
+    valid = ok & front[:, None]
+    L = _ref_shaped_radiance(light, wi)
+    return wi, dist, L, pdf, valid, x
+
+
+def _sample_sphere(light, p, u):
+    m3, c = D._frame(light)
+    scale = float(np.cbrt(abs(np.linalg.det(m3))))
+    R = float(light.radius) * scale
+    if R <= 0:
+        return None        # a zero-radius sphere has no area: it emits nothing
+    dc = c[None, :] - p
     d = np.linalg.norm(dc, axis=-1)
-    sin2 = (0.4 / d) ** 2
-    cm = np.sqrt(1 - sin2)
-    loc, pdf_ref = sampling.uniform_cone(u, cm[:, None], one_minus_cos_max=(sin2 / (1 + cm))[:, None])
-    np.testing.assert_array_equal(wi, sampling.to_world(loc, (dc / d[:, None])[:, None, :]))
-    np.testing.assert_array_equal(pdf, pdf_ref)
-    np.testing.assert_allclose(np.linalg.norm(x - np.array([0.3, -0.2, 2.0]), axis=-1), 0.4, rtol=1e-9)
-    assert L.shape == wi.shape and (L == 1.0).all()
+    outside = d > R * (1.0 + 1e-9)
+    axis = dc / np.where(d > 0, d, 1.0)[:, None]
+    sin2 = np.where(outside, (R / np.where(d > 0, d, 1.0)) ** 2, 0.0)
+    cos_max = np.sqrt(np.maximum(0.0, 1.0 - sin2))
+    omc = sin2 / (1.0 + cos_max)
+    # sampling.uniform_cone + to_world, fused (same arithmetic, fewer (m, k, 3) temporaries)
+    omc = np.clip(omc, 0.0, 2.0)
+    tt = u[..., 0] * omc[:, None]                     # 1 - cos
+    cos_t = 1.0 - tt
+    r = np.sqrt(np.maximum(0.0, tt * (2.0 - tt)))
+    phi = 2.0 * np.pi * u[..., 1]
+    lx = r * np.cos(phi)
+    ly = r * np.sin(phi)
+    with np.errstate(divide="ignore"):
+        pdf = np.broadcast_to(np.where(omc > 0.0, sampling.INV_2PI / np.where(omc > 0.0, omc, 1.0), np.inf)[:, None],
+                              cos_t.shape)
+    tv, bv = sampling.frame_from_normal(axis)
+    wi = np.empty(cos_t.shape + (3,))
+    for j in range(3):
+        wi[..., j] = lx * tv[:, None, j] + ly * bv[:, None, j] + cos_t * axis[:, None, j]
+    sin2_t = lx ** 2 + ly ** 2
+    dist = d[:, None] * cos_t - np.sqrt(np.maximum(0.0, R * R - (d * d)[:, None] * sin2_t))
+    dist = np.maximum(dist, 0.0)
+    x = p[:, None, :] + wi * dist[..., None]
+    valid = outside[:, None] & np.isfinite(pdf) & (pdf > 0)
+    pdf = np.where(valid, pdf, 0.0)
+    L = _ref_shaped_radiance(light, wi)
+    return wi, dist, L, pdf, valid, x
+
+
+def _sample_cylinder(light, p, u):
+    m3, o = D._frame(light)
+    r, ln = float(light.radius), float(light.length)
+    if r <= 0 or ln <= 0:
+        return None
+    xl = (u[..., 0] - 0.5) * ln
+    phi = 2.0 * np.pi * u[..., 1]
+    cp, sp = np.cos(phi), np.sin(phi)
+    rc, rs = r * cp, r * sp
+    x = np.empty(xl.shape + (3,))
+    for j in range(3):                    # o + xl m3[0] + r cos m3[1] + r sin m3[2]
+        x[..., j] = o[j] + xl * m3[0, j] + rc * m3[1, j] + rs * m3[2, j]
+    # normal: local (0, cos, sin) through the inverse transpose; the area Jacobian
+    # |d/dx x d/dphi| = 2 pi r ln |cos (e0 x e2) - sin (e0 x e1)|: both as quadratic forms
+    # in (cos, sin), so no per-sample (m, k, 3) cross product or norm is needed
+    a = np.linalg.inv(m3).T
+    a1, a2 = a[1], a[2]
+    nn = np.sqrt(np.maximum(cp * cp * (a1 @ a1) + 2.0 * cp * sp * (a1 @ a2) + sp * sp * (a2 @ a2), 0.0))
+    inv_nn = 1.0 / np.where(nn > 0, nn, 1.0)
+    n_w = np.empty(x.shape)
+    for j in range(3):
+        n_w[..., j] = (cp * a1[j] + sp * a2[j]) * inv_nn
+    c02 = np.cross(m3[0], m3[2])
+    c01 = np.cross(m3[0], m3[1])
+    jac2 = cp * cp * (c02 @ c02) - 2.0 * cp * sp * (c02 @ c01) + sp * sp * (c01 @ c01)
+    jac = (2.0 * np.pi * r * ln) * np.sqrt(np.maximum(jac2, 0.0))
+    area_pdf = np.where(jac > 0, 1.0 / np.where(jac > 0, jac, 1.0), 0.0)
+    wi, dist, pdf, ok = _area_to_solid(p, x, n_w, area_pdf)
+    L = _ref_shaped_radiance(light, wi)
+    return wi, dist, L, pdf, ok, x
+
+
+def _sample_distant(light, p, u):
+    m3, _ = D._frame(light)
+    axis = D._unit(m3[2])                               # toward the light (it emits along -Z)
+    m, k = u.shape[:2]
+    half = 0.5 * np.radians(float(np.clip(light.angle, 0.0, 360.0)))
+    omc = 2.0 * np.sin(0.5 * half) ** 2
+    if omc <= 0.0:
+        wi = np.broadcast_to(axis, (m, k, 3)).copy()
+        pdf = np.ones((m, k))
+    else:
+        loc, pdf = sampling.uniform_cone(u, 1.0 - omc, one_minus_cos_max=omc)
+        wi = sampling.to_world(loc, axis)
+    dist = np.full((m, k), np.inf)
+    L = _ref_shaped_radiance(light, wi)
+    return wi, dist, L, pdf, np.ones((m, k), bool), None
+
+
+def _sample_dome(light, p, u, normals, probe):
+    m, k = u.shape[:2]
+    nrm = np.where(probe[:, None], np.array([0.0, 0.0, 1.0]), normals)
+    f = D.DOME_COSINE_FRACTION
+
+    def hemi_pdf(w):
+        c = (w * nrm[:, None, :]).sum(-1)
+        return np.where(probe[:, None], sampling.INV_4PI, sampling.mixture_pdf(c, f))
+
+    def hemi_sample(uu):
+        dh, _ = sampling.mixture_hemisphere(uu, f)
+        ds, _ = sampling.uniform_sphere(uu)
+        d = np.where(probe[:, None, None], ds, dh)
+        return sampling.to_world(d, nrm[:, None, :])
+
+    if not light.texture:
+        wi = hemi_sample(u)
+        pdf = hemi_pdf(wi)
+        L = np.broadcast_to(D._light_radiance(light), (m, k, 3))
+    else:
+        dm = D._dome_map(light)
+        a = D.DOME_IMPORTANCE_FRACTION
+        pick = u[..., 0] < a
+        ua = np.where(pick, u[..., 0] / a, (u[..., 0] - a) / (1.0 - a))
+        uu = np.stack([np.minimum(ua, sampling.ONE_MINUS_EPS), u[..., 1]], -1)
+        w_imp, _ = dm.sample(uu)
+        w_hem = hemi_sample(uu)
+        wi = np.where(pick[..., None], w_imp, w_hem)
+        pdf = a * dm.pdf(wi) + (1.0 - a) * hemi_pdf(wi)
+        L = D._light_radiance(light) * dm.lookup(wi)
+    valid = pdf > 0
+    return wi, np.full((m, k), np.inf), L, np.where(valid, pdf, 0.0), valid, None
+
+
+
+
+REF_SAMPLERS = {"rect": _sample_rect, "disk": _sample_disk, "sphere": _sample_sphere,
+                "cylinder": _sample_cylinder, "distant": _sample_distant}
+
+
+def reference_direct(lights, tracer, pts, nrm, k, rng, sh_order=1):
+    """E, sh, E_var, rays of direct_light by the numpy reference samplers and dense sums."""
+    n = pts.shape[0]
+    nc = (sh_order + 1) ** 2
+    E, sh, var, rays = np.zeros((n, 3)), np.zeros((n, nc, 3)), np.zeros((n, 3)), 0
+    probe = np.linalg.norm(nrm, axis=-1) < 0.5
+    org = tracer.offset(pts, np.where(probe[:, None], 0.0, D._unit(nrm)))
+    for lt in lights:
+        kk = 1 if D._is_delta(lt) else k
+        b = D._bound(lt)
+        lit = np.ones(n, bool) if b is None else probe | (((b[0] - pts) * nrm).sum(-1) > -b[1])
+        sel = np.flatnonzero(lit)
+        u = sampling.stratified_2d(sel.size, kk, rng)
+        p, nr, pr = pts[sel], nrm[sel], probe[sel]
+        if lt.kind == "dome":
+            smp = _sample_dome(lt, p, u, nr, pr)
+        else:
+            smp = REF_SAMPLERS[lt.kind](lt, p, u)
+        if smp is None:
+            continue
+        wi, dist, L, pdf, valid, xl = smp
+        L = np.array(np.broadcast_to(L, wi.shape))
+        cos = (wi * nr[:, None, :]).sum(-1)
+        active = valid & (pdf > 0) & (pr[:, None] | (cos > 0)) & (L.max(-1) > 0)
+        ri, si = np.nonzero(active)
+        o = org[sel][ri]
+        tfar = None
+        if xl is not None:
+            eps = 2.0 * tracer.epsilon(xl[ri, si]) + tracer.epsilon(o)
+            tfar = np.maximum(np.linalg.norm(xl[ri, si] - o, axis=-1) - eps, 0.0)
+        vis = ~tracer.occluded(o, wi[ri, si], tfar)
+        rays += ri.size
+        w = np.zeros(wi.shape[:2])
+        w[ri[vis], si[vis]] = 1.0 / (pdf[ri[vis], si[vis]] * kk)
+        Lw = L * w[..., None]
+        c = np.where(pr[:, None], 0.0, np.maximum(cos, 0.0)) * (w > 0)
+        E[sel] += np.einsum("mk,mkc->mc", c, Lw)
+        sh[sel] += np.einsum("mkj,mkc->mjc", sh_basis(wi, sh_order) * (w > 0)[..., None], Lw)
+        if not D._is_delta(lt):
+            var[sel] += strata_variance(Lw * (c * kk)[..., None])
+    return E, sh, var, rays
+
+
+SLAB = np.array([[[-3, 0.0, 0.5], [0, 0.0, 0.5], [0, 3.0, 0.5]], [[-3, 0.0, 0.5], [0, 3.0, 0.5], [-3, 3.0, 0.5]]])
+
+
+def _shape_lights():
+    m = frame((0.1, 0.2, 1.0), rot_x(20))
+    sheared = frame((0.1, 0.2, 1.0), np.array([[1.0, 0, 0], [0.4, 1.0, 0], [0, 0, 1.0]]))
+    cyl = frame((0.0, 0.3, 1.2), rot_x(35) * np.array([[1.0], [1.5], [0.7]]))   # scaled and rotated
+    return {
+        "rect": [light("rect", m, 2.0, width=0.6, height=0.4)],
+        "rect_sheared_and_tiny": [light("rect", sheared, 1.0, width=0.5, height=0.5),
+                                  light("rect", frame((0, 0, 40.0)), 1.0, width=0.1, height=0.1)],
+        "disk": [light("disk", m, 2.0, radius=0.3)],
+        "sphere": [light("sphere", frame((0.1, 0.2, 1.0)), 3.0, radius=0.3)],
+        "cylinder": [light("cylinder", cyl, 1.5, radius=0.1, length=0.8)],
+        "distant": [light("distant", frame(rot=rot_x(-30)), 2.0, angle=5.0),
+                    light("distant", frame(rot=rot_x(20)), 1.0, angle=0.0)],
+        "dome": [light("dome", frame(), 0.7)],
+        "shaped": [light("disk", frame((0, 0, 2.0)), 1.0, radius=0.2, shaping_cone_angle=30.0,
+                         shaping_cone_softness=0.5, shaping_focus=2.0, shaping_focus_tint=np.array([0.5, 0.2, 1.0])),
+                   light("rect", frame((0.5, 0, 2.0)), 1.0, width=0.5, height=0.3, shaping_cone_angle=40.0),
+                   light("sphere", frame((0, 0.5, 2.0)), 1.0, radius=0.1, shaping_focus=3.0)],
+    }
+
+
+@pytest.mark.parametrize("kind", list(_shape_lights()))
+def test_compiled_kernel_matches_numpy_reference(kind):
+    # random receivers and normals (some probes), a slab that shadows part of the samples
+    lights = _shape_lights()[kind]
+    rng = np.random.default_rng(4)
+    n = 160
+    pts = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(-0.2, 0.2, n)])
+    nrm = rng.normal(size=(n, 3)) + [0, 0, 1.5]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm[:12] = 0.0                                                   # probes
+    tracer = RayTracer(SLAB)
+    for k in (16, 7):                                                # grid and Latin hypercube strata
+        got = direct_light(lights, list(range(len(lights))), tracer, pts, nrm, np.zeros(n, int), n_samples=k,
+                           rng=np.random.default_rng(7), sh_order=2)
+        E, sh, var, rays = reference_direct(lights, tracer, pts, nrm, k, np.random.default_rng(7), sh_order=2)
+        assert got.rays == rays > 0
+        assert (E[:, 0] > 0).any()
+        np.testing.assert_allclose(got.E, E, rtol=1e-9, atol=1e-12 * np.abs(E).max())
+        np.testing.assert_allclose(got.sh, sh, rtol=1e-9, atol=1e-12 * np.abs(sh).max())
+        np.testing.assert_allclose(got.E_var, var, rtol=1e-8, atol=1e-12 * max(np.abs(var).max(), 1e-300))
+
+
+def test_threads_bit_identical_and_strata_match_sampling():
+    from uberbake.bake import direct_kernels as K
+
+    lights = [lt for v in _shape_lights().values() for lt in v]
+    rng = np.random.default_rng(5)
+    n = 300
+    pts = rng.uniform(-1, 1, (n, 3))
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    args = (lights, list(range(len(lights))), RayTracer(SLAB), pts, nrm, np.zeros(n, int))
+    a = direct_light(*args, n_samples=16, rng=np.random.default_rng(1), chunk_rays=500, threads=1)
+    b = direct_light(*args, n_samples=16, rng=np.random.default_rng(1), chunk_rays=500, threads=2)
+    for x, y in ((a.E, b.E), (a.sh, b.sh), (a.E_var, b.E_var)):
+        np.testing.assert_array_equal(x, y)
+    assert a.rays == b.rays
+    # the kernels' grid uniforms are sampling.stratified_2d's, bit for bit (same draws)
+    for k in (1, 4, 6, 16, 7):
+        u, ga, gb = D._draw_strata(50, k, np.random.default_rng(3))
+        if ga:
+            v = np.empty_like(u)
+            K.strata_u(u, ga, gb, v)
+            u = v
+        np.testing.assert_array_equal(u, sampling.stratified_2d(50, k, np.random.default_rng(3)))
+
+
+def test_sincos_matches_libm():
+    from uberbake.jit import kernel, sincos
+
+    @kernel(cache=False)
+    def run(x, out):
+        for i in range(x.shape[0]):
+            out[i, 0], out[i, 1] = sincos(x[i])
+
+    x = np.concatenate([2 * np.pi * np.random.default_rng(0).random(20000), np.linspace(-7, 7, 20001),
+                        np.arange(-16, 17) * np.pi / 4, [0.0, -0.0, 1e-300, np.nextafter(2 * np.pi, 0)]])
+    out = np.empty((x.size, 2))
+    run(x, out)
+    assert np.abs(out[:, 0] - np.sin(x)).max() < 4e-16
+    assert np.abs(out[:, 1] - np.cos(x)).max() < 4e-16

@@ -27,9 +27,12 @@ Rules for a kernel:
 """
 from __future__ import annotations
 
-import numba
+import math
 
-__all__ = ["kernel"]
+import numba
+import numpy as np
+
+__all__ = ["kernel", "sincos"]
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath=False, boundscheck=False)
 
@@ -40,3 +43,38 @@ def kernel(fn=None, **options):
     if fn is None:
         return lambda f: numba.njit(**opts)(f)
     return numba.njit(**opts)(fn)
+
+
+# -- shared kernel math ---------------------------------------------------------------
+# pi/2 in two parts (Cody-Waite): the high part has 32 significant bits, so q * _PIO2_HI is
+# exact for the quadrant counts of the angles here (|x| < 2^20).
+_PIO2_HI = 1.5707963267341256
+_PIO2_LO = 6.077100506506192e-11
+_TWO_OVER_PI = 0.6366197723675814
+# Taylor coefficients of sin and cos on [-pi/4, pi/4] (truncation error < 5e-17)
+_S3, _S5, _S7, _S9, _S11, _S13, _S15 = (-1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800,
+                                        1 / 6227020800, -1 / 1307674368000)
+_C2, _C4, _C6, _C8, _C10, _C12, _C14, _C16 = (-1 / 2, 1 / 24, -1 / 720, 1 / 40320, -1 / 3628800,
+                                              1 / 479001600, -1 / 87178291200, 1 / 20922789888000)
+
+
+@kernel
+def sincos(x):
+    """(sin x, cos x) for |x| < ~1e5, within a few 1e-16 of libm's.
+
+    libm's sin and cos cost ~13 ns each in a kernel here, most of a light sample; this
+    shares one range reduction (quadrant q, x - q pi/2 in two parts) and two short
+    polynomials between them and selects the quadrant without branches.
+    """
+    q = math.floor(x * _TWO_OVER_PI + 0.5)
+    r = (x - q * _PIO2_HI) - q * _PIO2_LO
+    z = r * r
+    sn = r + r * z * (_S3 + z * (_S5 + z * (_S7 + z * (_S9 + z * (_S11 + z * (_S13 + z * _S15))))))
+    cs = 1.0 + z * (_C2 + z * (_C4 + z * (_C6 + z * (_C8 + z * (_C10 + z * (_C12 + z * (_C14 + z * _C16)))))))
+    iq = np.int64(q) & 3
+    odd = iq & 1
+    s_ = cs if odd else sn
+    c_ = sn if odd else cs
+    s_sign = 1.0 - 2.0 * (iq >> 1)
+    c_sign = 1.0 - 2.0 * ((iq + 1) >> 1 & 1)
+    return s_ * s_sign, c_ * c_sign

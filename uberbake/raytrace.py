@@ -169,6 +169,11 @@ class RayTracer:
         mag = np.abs(np.asarray(points, dtype=np.float64)).max(axis=-1)
         return np.maximum(_ULP_FACTOR * mag, _DIAG_FACTOR * self.diagonal)
 
+    def epsilon_params(self) -> tuple[float, float]:
+        """(ulp_factor, floor) with ``epsilon(p) = max(ulp_factor * max|p_i|, floor)``, for
+        compiled kernels that offset points of their own (light samples)."""
+        return _ULP_FACTOR, _DIAG_FACTOR * self.diagonal
+
     def offset(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """Move points (n, 3) off their surface along unit normals (n, 3)."""
         points = np.asarray(points, dtype=np.float64)

@@ -23,6 +23,7 @@ Y1-1 = 0.488603 y, Y10 = 0.488603 z, Y11 = 0.488603 x in world directions.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import lru_cache, partial
 from typing import Callable, Sequence
@@ -30,9 +31,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from uberbake import sampling
-from uberbake.bake.error import strata_variance
+from uberbake.bake.error import contrast_plan
 from uberbake.errors import LightError
 from uberbake.raytrace import ordered_map
+from uberbake.sampling import _grid_shape
 
 # Shadow rays per occluded() call (receivers are chunked to stay below this; chunks this
 # size keep the temporaries near the caches and give the threads enough jobs to overlap).
@@ -83,37 +85,7 @@ def sh_basis(dirs: np.ndarray, order: int = 1) -> np.ndarray:
     return np.stack(cols, axis=-1)
 
 
-def _sh_into(out: np.ndarray, d: np.ndarray, order: int) -> None:
-    """``np.moveaxis(sh_basis(d, order), -1, 1)`` written into out (m, nc, k) for dirs (m, k, 3)."""
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    out[:, 0] = 0.282095
-    if order >= 1:
-        np.multiply(y, 0.488603, out=out[:, 1])
-        np.multiply(z, 0.488603, out=out[:, 2])
-        np.multiply(x, 0.488603, out=out[:, 3])
-    if order >= 2:
-        out[:, 4] = 1.092548 * x * y
-        out[:, 5] = 1.092548 * y * z
-        out[:, 6] = 0.315392 * (3.0 * z * z - 1.0)
-        out[:, 7] = 1.092548 * x * z
-        out[:, 8] = 0.546274 * (x * x - y * y)
-    if order > 2:
-        raise ValueError(f"sh_order {order} not supported (0, 1 or 2)")
-
-
 # -- light helpers -----------------------------------------------------------------
-def _absmax(x: np.ndarray) -> np.ndarray:
-    """(n, 1) float64 largest |component| of points (n, 3): ``RayTracer.epsilon`` accepts it
-    in place of the points (it reduces over the last axis) and skips a slow 3-wide reduce."""
-    a = np.abs(x)
-    return np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])[:, None]
-
-
-def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row dot products of (..., 3) arrays without a 3-wide ufunc reduce."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0, n, 1.0)
@@ -159,18 +131,6 @@ def shaping_factor(light, emit_dirs: np.ndarray) -> np.ndarray:
         tint = np.asarray(light.shaping_focus_tint, dtype=np.float64).reshape(3)
         out = out * (tint + (1.0 - tint) * ff[..., None])
     return out
-
-
-def _shaped_radiance(light, wi: np.ndarray) -> np.ndarray:
-    """(m, k, 3) radiance arriving along -wi (unit dirs toward the light, (m, k, 3)).
-
-    Without shaping it is a read-only broadcast of the constant radiance (no per-sample
-    array is built); otherwise radiance * ``shaping_factor(light, -wi)``.
-    """
-    Le = _light_radiance(light)
-    if float(light.shaping_cone_angle) >= 180.0 and float(light.shaping_focus) <= 0.0:
-        return np.broadcast_to(Le, wi.shape)
-    return Le * shaping_factor(light, -wi)
 
 
 @lru_cache(maxsize=8)
@@ -294,11 +254,11 @@ def _linked(light, receiver_mesh: np.ndarray) -> np.ndarray:
     return out
 
 
-# -- per-kind samplers -----------------------------------------------------------------
-# Each returns (wi (m,k,3) unit dirs toward the light, dist (m,k) distance to the
-# sample or inf, Le (m,k,3) radiance arriving along -wi, pdf (m,k) solid-angle pdf,
-# valid (m,k) bool, lpos (m,k,3) sample point or None). Delta samplers return
-# pdf = 1 and Le = the irradiance normal to wi.
+# -- light sampling: compiled kernels (uberbake/bake/direct_kernels.py) --------------------------
+# Each light shape has one compiled emit kernel that samples it (docs/lights.md has the
+# strategies) and writes the active shadow rays straight into occluded()'s float32 arrays;
+# ``_light_prep`` packs the light's parameters for it once per light. The numpy
+# ``_spherical_rect`` below is kept for uberbake/bake/doors.py (the kernel has its own copy).
 
 def _spherical_rect(p, s, ex, ey, u):
     """Ureña et al. 2013 spherical rectangle sampling (after pbrt-v4).
@@ -354,60 +314,6 @@ def _spherical_rect(p, s, ex, ey, u):
     return pts, pdf, omega
 
 
-def _area_to_solid(p, x, n_light, area_pdf):
-    """Convert area samples x (m,k,3) with unit normals to (wi, dist, pdf, cos_l)."""
-    d = x - p[:, None, :]
-    dist = np.sqrt(_dot3(d, d))
-    wi = d / np.where(dist > 0, dist, 1.0)[..., None]
-    cos_l = -_dot3(wi, n_light)         # cosine at the light between its normal and -wi
-    ok = (cos_l > 1e-12) & (dist > 0)
-    pdf = np.where(ok, area_pdf * dist * dist / np.where(ok, cos_l, 1.0), 0.0)
-    return wi, dist, pdf, ok
-
-
-def _sample_rect(light, p, u):
-    m3, o = _frame(light)
-    ex = m3[0] * float(light.width)
-    ey = m3[1] * float(light.height)
-    s = o - 0.5 * ex - 0.5 * ey
-    nz = np.cross(ex, ey)
-    area = float(np.linalg.norm(nz))
-    if area <= 0:
-        return None
-    n_emit = nz / area
-    if np.dot(n_emit, -m3[2]) < 0:
-        n_emit = -n_emit
-    m, k = u.shape[:2]
-    front = (p - o) @ n_emit > 0                       # receivers on the emitting side
-    wi = np.zeros((m, k, 3))
-    dist = np.zeros((m, k))
-    pdf = np.zeros((m, k))
-    ok = np.zeros((m, k), bool)
-    x = np.zeros((m, k, 3))
-    use = np.zeros(m, bool)
-    ortho = abs(np.dot(ex, ey)) <= 1e-9 * np.linalg.norm(ex) * np.linalg.norm(ey)
-    idx = np.flatnonzero(front)
-    if ortho and idx.size:
-        xs, pdf_s, omega = _spherical_rect(p[idx], s, ex, ey, u[idx])
-        good = omega > _MIN_SPHERICAL_RECT
-        gi = idx[good]
-        use[gi] = True
-        d = xs[good] - p[gi][:, None, :]
-        dd = np.linalg.norm(d, axis=-1)
-        wi[gi] = d / np.where(dd > 0, dd, 1.0)[..., None]
-        dist[gi] = dd
-        pdf[gi] = pdf_s[good][:, None]
-        ok[gi] = dd > 0
-        x[gi] = xs[good]
-    ai = np.flatnonzero(front & ~use)                   # area sampling (tiny or sheared)
-    if ai.size:
-        xa = s + u[ai, :, 0:1] * ex + u[ai, :, 1:2] * ey
-        wi[ai], dist[ai], pdf[ai], ok[ai] = _area_to_solid(p[ai], xa, n_emit, 1.0 / area)
-        x[ai] = xa
-    L = _shaped_radiance(light, wi)
-    return wi, dist, L, pdf, ok, x
-
-
 def _bound(light) -> tuple[np.ndarray, float] | None:
     """World bounding sphere (centre, radius) of a finite light, None for distant/dome."""
     if light.kind not in ("rect", "disk", "sphere", "cylinder"):
@@ -425,212 +331,205 @@ def _bound(light) -> tuple[np.ndarray, float] | None:
     return o, float(r) * (1.0 + 1e-6)
 
 
-def _sample_disk(light, p, u):
-    m3, o = _frame(light)
-    r = float(light.radius)
-    nz = np.cross(m3[0], m3[1])
-    jac = float(np.linalg.norm(nz))
-    area = np.pi * r * r * jac
-    if area <= 0:
-        return None
-    n_emit = nz / jac
-    if np.dot(n_emit, -m3[2]) < 0:
-        n_emit = -n_emit
-    front = (p - o) @ n_emit > 0
-    q = sampling.concentric_disk(u) * r
-    x = o + q[..., 0:1] * m3[0] + q[..., 1:2] * m3[1]
-    wi, dist, pdf, ok = _area_to_solid(p, x, n_emit, 1.0 / area)
-    valid = ok & front[:, None]
-    L = _shaped_radiance(light, wi)
-    return wi, dist, L, pdf, valid, x
-
-
-def _sample_sphere(light, p, u):
-    m3, c = _frame(light)
-    scale = float(np.cbrt(abs(np.linalg.det(m3))))
-    R = float(light.radius) * scale
-    if R <= 0:
-        return None        # a zero-radius sphere has no area: it emits nothing
-    dc = c[None, :] - p
-    d = np.linalg.norm(dc, axis=-1)
-    outside = d > R * (1.0 + 1e-9)
-    axis = dc / np.where(d > 0, d, 1.0)[:, None]
-    sin2 = np.where(outside, (R / np.where(d > 0, d, 1.0)) ** 2, 0.0)
-    cos_max = np.sqrt(np.maximum(0.0, 1.0 - sin2))
-    omc = sin2 / (1.0 + cos_max)
-    # sampling.uniform_cone + to_world, fused (same arithmetic, fewer (m, k, 3) temporaries)
-    omc = np.clip(omc, 0.0, 2.0)
-    tt = u[..., 0] * omc[:, None]                     # 1 - cos
-    cos_t = 1.0 - tt
-    r = np.sqrt(np.maximum(0.0, tt * (2.0 - tt)))
-    phi = 2.0 * np.pi * u[..., 1]
-    lx = r * np.cos(phi)
-    ly = r * np.sin(phi)
-    with np.errstate(divide="ignore"):
-        pdf = np.broadcast_to(np.where(omc > 0.0, sampling.INV_2PI / np.where(omc > 0.0, omc, 1.0), np.inf)[:, None],
-                              cos_t.shape)
-    tv, bv = sampling.frame_from_normal(axis)
-    wi = np.empty(cos_t.shape + (3,))
-    for j in range(3):
-        wi[..., j] = lx * tv[:, None, j] + ly * bv[:, None, j] + cos_t * axis[:, None, j]
-    sin2_t = lx ** 2 + ly ** 2
-    dist = d[:, None] * cos_t - np.sqrt(np.maximum(0.0, R * R - (d * d)[:, None] * sin2_t))
-    dist = np.maximum(dist, 0.0)
-    x = p[:, None, :] + wi * dist[..., None]
-    valid = outside[:, None] & np.isfinite(pdf) & (pdf > 0)
-    pdf = np.where(valid, pdf, 0.0)
-    L = _shaped_radiance(light, wi)
-    return wi, dist, L, pdf, valid, x
-
-
-def _sample_cylinder(light, p, u):
-    m3, o = _frame(light)
-    r, ln = float(light.radius), float(light.length)
-    if r <= 0 or ln <= 0:
-        return None
-    xl = (u[..., 0] - 0.5) * ln
-    phi = 2.0 * np.pi * u[..., 1]
-    cp, sp = np.cos(phi), np.sin(phi)
-    rc, rs = r * cp, r * sp
-    x = np.empty(xl.shape + (3,))
-    for j in range(3):                    # o + xl m3[0] + r cos m3[1] + r sin m3[2]
-        x[..., j] = o[j] + xl * m3[0, j] + rc * m3[1, j] + rs * m3[2, j]
-    # normal: local (0, cos, sin) through the inverse transpose; the area Jacobian
-    # |d/dx x d/dphi| = 2 pi r ln |cos (e0 x e2) - sin (e0 x e1)|: both as quadratic forms
-    # in (cos, sin), so no per-sample (m, k, 3) cross product or norm is needed
-    a = np.linalg.inv(m3).T
-    a1, a2 = a[1], a[2]
-    nn = np.sqrt(np.maximum(cp * cp * (a1 @ a1) + 2.0 * cp * sp * (a1 @ a2) + sp * sp * (a2 @ a2), 0.0))
-    inv_nn = 1.0 / np.where(nn > 0, nn, 1.0)
-    n_w = np.empty(x.shape)
-    for j in range(3):
-        n_w[..., j] = (cp * a1[j] + sp * a2[j]) * inv_nn
-    c02 = np.cross(m3[0], m3[2])
-    c01 = np.cross(m3[0], m3[1])
-    jac2 = cp * cp * (c02 @ c02) - 2.0 * cp * sp * (c02 @ c01) + sp * sp * (c01 @ c01)
-    jac = (2.0 * np.pi * r * ln) * np.sqrt(np.maximum(jac2, 0.0))
-    area_pdf = np.where(jac > 0, 1.0 / np.where(jac > 0, jac, 1.0), 0.0)
-    wi, dist, pdf, ok = _area_to_solid(p, x, n_w, area_pdf)
-    L = _shaped_radiance(light, wi)
-    return wi, dist, L, pdf, ok, x
-
-
-def _sample_distant(light, p, u):
-    m3, _ = _frame(light)
-    axis = _unit(m3[2])                               # toward the light (it emits along -Z)
-    m, k = u.shape[:2]
-    half = 0.5 * np.radians(float(np.clip(light.angle, 0.0, 360.0)))
-    omc = 2.0 * np.sin(0.5 * half) ** 2
-    if omc <= 0.0:
-        wi = np.broadcast_to(axis, (m, k, 3)).copy()
-        pdf = np.ones((m, k))
-    else:
-        loc, pdf = sampling.uniform_cone(u, 1.0 - omc, one_minus_cos_max=omc)
-        wi = sampling.to_world(loc, axis)
-    dist = np.full((m, k), np.inf)
-    L = _shaped_radiance(light, wi)
-    return wi, dist, L, pdf, np.ones((m, k), bool), None
-
-
-def _sample_dome(light, p, u, normals, probe):
-    m, k = u.shape[:2]
-    nrm = np.where(probe[:, None], np.array([0.0, 0.0, 1.0]), normals)
-    f = DOME_COSINE_FRACTION
-
-    def hemi_pdf(w):
-        c = (w * nrm[:, None, :]).sum(-1)
-        return np.where(probe[:, None], sampling.INV_4PI, sampling.mixture_pdf(c, f))
-
-    def hemi_sample(uu):
-        dh, _ = sampling.mixture_hemisphere(uu, f)
-        ds, _ = sampling.uniform_sphere(uu)
-        d = np.where(probe[:, None, None], ds, dh)
-        return sampling.to_world(d, nrm[:, None, :])
-
-    if not light.texture:
-        wi = hemi_sample(u)
-        pdf = hemi_pdf(wi)
-        L = np.broadcast_to(_light_radiance(light), (m, k, 3))
-    else:
-        dm = _dome_map(light)
-        a = DOME_IMPORTANCE_FRACTION
-        pick = u[..., 0] < a
-        ua = np.where(pick, u[..., 0] / a, (u[..., 0] - a) / (1.0 - a))
-        uu = np.stack([np.minimum(ua, sampling.ONE_MINUS_EPS), u[..., 1]], -1)
-        w_imp, _ = dm.sample(uu)
-        w_hem = hemi_sample(uu)
-        wi = np.where(pick[..., None], w_imp, w_hem)
-        pdf = a * dm.pdf(wi) + (1.0 - a) * hemi_pdf(wi)
-        L = _light_radiance(light) * dm.lookup(wi)
-    valid = pdf > 0
-    return wi, np.full((m, k), np.inf), L, np.where(valid, pdf, 0.0), valid, None
-
-
-_SAMPLERS = {"rect": _sample_rect, "disk": _sample_disk, "sphere": _sample_sphere,
-             "cylinder": _sample_cylinder, "distant": _sample_distant}
+_KINDS = ("rect", "disk", "sphere", "cylinder", "distant", "dome")
 
 
 def _is_delta(light) -> bool:
     return light.kind == "distant" and float(light.angle) <= 0.0
 
 
+def _shaping_params(light) -> np.ndarray:
+    """(14,) float64 radiance and ShapingAPI parameters of a light (layout: direct_kernels)."""
+    out = np.zeros(14)
+    out[0:3] = _light_radiance(light)
+    cone = float(light.shaping_cone_angle)
+    focus = float(light.shaping_focus)
+    if cone >= 180.0 and focus <= 0.0:
+        return out
+    out[11:14] = _light_axis(light)
+    if cone < 180.0:
+        cutoff = float(np.radians(max(cone, 0.0)))
+        soft = float(np.clip(light.shaping_cone_softness, 0.0, 1.0))
+        out[3:6] = 1.0, cutoff, cutoff * (1.0 - soft)
+    if focus > 0.0:
+        out[6:8] = 1.0, focus
+        out[8:11] = np.asarray(light.shaping_focus_tint, dtype=np.float64).reshape(3)
+    return out
+
+
+def _light_params(light) -> np.ndarray | None:
+    """(p,) float64 parameters of the light's emit kernel (None: it emits nothing)."""
+    m3, o = _frame(light)
+    kind = light.kind
+    if kind == "rect":
+        ex = m3[0] * float(light.width)
+        ey = m3[1] * float(light.height)
+        s = o - 0.5 * ex - 0.5 * ey
+        nz = np.cross(ex, ey)
+        area = float(np.linalg.norm(nz))
+        if area <= 0:
+            return None
+        n_emit = nz / area
+        if np.dot(n_emit, -m3[2]) < 0:
+            n_emit = -n_emit
+        exl, eyl = np.linalg.norm(ex), np.linalg.norm(ey)
+        rx, ry = ex / exl, ey / eyl
+        ortho = abs(np.dot(ex, ey)) <= 1e-9 * exl * eyl
+        return np.concatenate([s, rx, ry, np.cross(rx, ry), [exl, eyl], ex, ey, n_emit, o,
+                               [1.0 / area, float(ortho), _MIN_SPHERICAL_RECT]])
+    if kind == "disk":
+        r = float(light.radius)
+        nz = np.cross(m3[0], m3[1])
+        jac = float(np.linalg.norm(nz))
+        area = np.pi * r * r * jac
+        if area <= 0:
+            return None
+        n_emit = nz / jac
+        if np.dot(n_emit, -m3[2]) < 0:
+            n_emit = -n_emit
+        return np.concatenate([o, m3[0], m3[1], n_emit, [1.0 / area, r]])
+    if kind == "sphere":
+        R = float(light.radius) * float(np.cbrt(abs(np.linalg.det(m3))))
+        if R <= 0:
+            return None        # a zero-radius sphere has no area: it emits nothing
+        return np.concatenate([o, [R]])
+    if kind == "cylinder":
+        r, ln = float(light.radius), float(light.length)
+        if r <= 0 or ln <= 0:
+            return None
+        # normal: local (0, cos, sin) through the inverse transpose; the area Jacobian
+        # |d/dx x d/dphi| = 2 pi r ln |cos (e0 x e2) - sin (e0 x e1)|: both quadratic forms
+        a = np.linalg.inv(m3).T
+        a1, a2 = a[1], a[2]
+        c02, c01 = np.cross(m3[0], m3[2]), np.cross(m3[0], m3[1])
+        return np.concatenate([o, m3.ravel(), a1, a2,
+                               [a1 @ a1, a1 @ a2, a2 @ a2, c02 @ c02, c02 @ c01, c01 @ c01,
+                                r, ln, 2.0 * np.pi * r * ln]])
+    if kind == "distant":
+        half = 0.5 * np.radians(float(np.clip(light.angle, 0.0, 360.0)))
+        return np.concatenate([_unit(m3[2]), [2.0 * np.sin(0.5 * half) ** 2]])
+    return np.array([DOME_COSINE_FRACTION])       # constant dome
+
+
+def _light_prep(light, tr):
+    """What one light's chunks need, computed once per light in the calling thread:
+    (emit kernel or None for a textured dome, params, shaping, has_tfar, ulp, floor, do_var),
+    or None where the light emits nothing."""
+    from uberbake.bake import direct_kernels as K
+
+    if light.kind == "dome" and light.texture:
+        emit, lp = None, np.zeros(0)
+    else:
+        lp = _light_params(light)
+        if lp is None:
+            return None
+        emit = getattr(K, "emit_" + light.kind)
+    has_tfar = light.kind not in ("distant", "dome")
+    ulp, floor = tr.epsilon_params()      # RayTracer.epsilon, evaluated in the kernel
+    return emit, lp, _shaping_params(light), has_tfar, ulp, floor, not _is_delta(light)
+
+
+@lru_cache(maxsize=64)
+def _plan(k: int):
+    """``error.contrast_plan(k)`` with the kernel's contrast mode (4 grid, 5 Latin 4s, 2 pairs)."""
+    idx, _, norm = contrast_plan(k)
+    shape = _grid_shape(k)
+    mode = 4 if shape is not None and min(shape) >= 2 else (5 if shape is None and k >= 4 else 2)
+    return np.ascontiguousarray(idx, np.int64), mode, float(norm)
+
+
+def _draw_strata(n: int, k: int, rng: np.random.Generator):
+    """``sampling.stratified_2d(n, k, rng)``, its random draws in the same order, as
+    (u (n, k, 2) float64, ga, gb): for a ga x gb grid, u is the raw jitter and the emit
+    kernels form the cell uniforms themselves (the same arithmetic, one pass less);
+    ga = gb = 0 when u holds the uniforms (Latin hypercube)."""
+    shape = _grid_shape(k)
+    if n == 0 or k == 0 or shape is None:
+        return sampling.stratified_2d(n, k, rng), 0, 0
+    return rng.random((n, k, 2)), shape[0], shape[1]
+
+
+_TLS = threading.local()
+_NO_VAR = np.zeros((0, 3))
+
+
+def _buffers(n: int):
+    """Per-thread ray buffers of at least n rows: o32, d32 (n, 3) float32, t32 (n,) float32,
+    ri, si (n,) int32, wi, lw (n, 3) float64, cosp (n,) float64. A chunk uses them only
+    while it runs (``_shadow_chunk`` returns fresh arrays)."""
+    b = getattr(_TLS, "bufs", None)
+    if b is not None and b[0].shape[0] >= n:
+        return b
+    size = max(int(n), 4096)
+    b = (np.empty((size, 3), np.float32), np.empty((size, 3), np.float32), np.empty(size, np.float32),
+         np.empty(size, np.int32), np.empty(size, np.int32), np.empty((size, 3)), np.empty((size, 3)),
+         np.empty(size))
+    if size <= 4 * CHUNK_RAYS:                   # keep the usual sizes for the next chunk
+        _TLS.bufs = b
+    return b
+
+
+def _sample_textured_dome(light, p, u, normals, probe):
+    """Textured dome samples (numpy: importance map + hemisphere mixture, one-sample MIS).
+
+    Returns wi (m, k, 3), L (m, k, 3) radiance along -wi, pdf (m, k), valid (m, k) bool.
+    """
+    nrm = np.where(probe[:, None], np.array([0.0, 0.0, 1.0]), normals)
+    f = DOME_COSINE_FRACTION
+    dm = _dome_map(light)
+    a = DOME_IMPORTANCE_FRACTION
+    pick = u[..., 0] < a
+    ua = np.where(pick, u[..., 0] / a, (u[..., 0] - a) / (1.0 - a))
+    uu = np.stack([np.minimum(ua, sampling.ONE_MINUS_EPS), u[..., 1]], -1)
+    w_imp, _ = dm.sample(uu)
+    dh, _ = sampling.mixture_hemisphere(uu, f)
+    ds, _ = sampling.uniform_sphere(uu)
+    w_hem = sampling.to_world(np.where(probe[:, None, None], ds, dh), nrm[:, None, :])
+    wi = np.where(pick[..., None], w_imp, w_hem)
+    c = (wi * nrm[:, None, :]).sum(-1)
+    hemi = np.where(probe[:, None], sampling.INV_4PI, sampling.mixture_pdf(c, f))
+    pdf = a * dm.pdf(wi) + (1.0 - a) * hemi
+    L = _light_radiance(light) * dm.lookup(wi)
+    valid = pdf > 0
+    return wi, L, np.where(valid, pdf, 0.0), valid
+
+
 def _shadow_chunk(points, normals, probe, origins, sh_order, job):
     """Shadow rays of one receiver chunk of one light (a ``direct_light`` job).
 
-    job : (light, tracer, sel (m,) receiver indices, u (m, k, 2) uniforms, done).
-    Returns (sel, acc (m, 1 + nc, 3) [E, SH...] sums, E_var part (m, 3) or None, rays, done).
+    job : (light, tracer, sel (m,) receiver indices, (u, ga, gb) from ``_draw_strata``,
+    done, prep from ``_light_prep``). Returns (sel, acc (m, 1 + nc, 3) [E, SH...] sums,
+    E_var part (m, 3) or None, rays, done).
     """
-    light, tr, sel, u, done = job
-    nc = (int(sh_order) + 1) ** 2
+    from uberbake.bake import direct_kernels as K
+
+    light, tr, sel, strata, done, prep = job
     if light is None:
         return None, None, None, 0, done
-    k = u.shape[1]
-    p, nr, pr = points[sel], normals[sel], probe[sel]
-    if light.kind == "dome":
-        smp = _sample_dome(light, p, u, nr, pr)
+    u, ga, gb = strata
+    emit, lp, shp, has_tfar, ulp, floor, do_var = prep
+    m, k = u.shape[:2]
+    bufs = _buffers(m * k)
+    if emit is not None:
+        c = emit(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor, *bufs)
     else:
-        smp = _SAMPLERS[light.kind](light, p, u)
-    if smp is None:
+        if ga:
+            jitter, u = u, np.empty_like(u)
+            K.strata_u(jitter, ga, gb, u)
+        wi, L, pdf, valid = _sample_textured_dome(light, points[sel], u, normals[sel], probe[sel])
+        c = K.emit_given(normals, probe, origins, sel, np.ascontiguousarray(wi), np.ascontiguousarray(L),
+                         pdf, valid, ulp, floor, *bufs)
+    if c == 0:
         return None, None, None, 0, None
-    wi, dist, L, pdf, valid, xl = smp
-    m = sel.size
-    nr_ = nr[:, None, :]
-    cos = wi[..., 0] * nr_[..., 0] + wi[..., 1] * nr_[..., 1] + wi[..., 2] * nr_[..., 2]
-    active = valid & (pdf > 0) & (pr[:, None] | (cos > 0))
-    if L.strides[:2] != (0, 0):               # radiance varies per sample (shaping, texture)
-        active &= L.max(-1) > 0
-    fi = np.flatnonzero(active)               # flat (receiver, sample) index, receiver-major
-    if fi.size == 0:
-        return None, None, None, 0, None
-    ri = fi // k
-    o = np.take(origins, np.take(sel, ri), axis=0)
-    d = np.take(wi.reshape(-1, 3), fi, axis=0)
-    if xl is None:
-        tfar = None
-    else:
-        xs = np.take(xl.reshape(-1, 3), fi, axis=0)
-        eps = 2.0 * tr.epsilon(_absmax(xs)) + tr.epsilon(_absmax(o))
-        diff = xs - o
-        tfar = np.maximum(np.sqrt(_dot3(diff, diff)) - eps, 0.0)
-    blocked = tr.occluded(o, d, tfar)
-    # dense per-sample weight: 1/(pdf k) where the sample is active and unblocked
-    wgt = np.zeros(m * k)
-    vis = fi[~blocked]
-    wgt[vis] = 1.0 / (np.take(pdf.reshape(-1), vis) * k)
-    wgt = wgt.reshape(m, k)
-    off = (wgt == 0.0)[..., None]           # inactive/blocked samples: exact zeros, so a
-    Lw = L * wgt[..., None]                 # non-finite value there cannot leak (0 * inf)
-    np.copyto(Lw, 0.0, where=off)                                  # (m, k, 3)
-    F = np.empty((m, 1 + nc, k))                                   # [cos+, Y_0, Y_1, ...]
-    F[:, 0] = np.where(pr[:, None], 0.0, np.maximum(cos, 0.0))
-    _sh_into(F[:, 1:], wi, sh_order)
-    np.copyto(F, 0.0, where=np.moveaxis(off, -1, 1))
-    acc = np.matmul(F, Lw)                                         # (m, 1 + nc, 3)
-    var = None
-    if k > 1 or not _is_delta(light):
-        var = strata_variance(Lw * (F[:, 0] * k)[..., None])        # of (m, k, 3) cos L / pdf
-    return sel, acc, var, int(fi.size), None
-
+    o32, d32, t32, ri, si, wi_, lw, cosp = bufs
+    blocked = tr.occluded(o32[:c], d32[:c], t32[:c] if has_tfar else None)
+    nc = (int(sh_order) + 1) ** 2
+    acc = np.zeros((m, 1 + nc, 3))
+    var = np.zeros((m, 3))
+    idx, mode, norm = _plan(int(k))
+    K.accumulate(c, np.ascontiguousarray(blocked, np.bool_), ri, si, wi_, lw, cosp, int(k), int(sh_order),
+                 bool(do_var), idx, mode, norm, acc, var, np.zeros((k, 3)))
+    return sel, acc, (var if do_var else None), int(c), None
 
 # -- the kernel ---------------------------------------------------------------------------
 def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.ndarray,
@@ -668,33 +567,40 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
     n = points.shape[0]
     receiver_mesh = np.broadcast_to(np.asarray(receiver_mesh, dtype=np.int64), (n,))
     gn = normals if geo_normals is None else np.asarray(geo_normals, np.float64).reshape(-1, 3)
+    if int(sh_order) not in (0, 1, 2):
+        raise ValueError(f"sh_order {sh_order} not supported (0, 1 or 2)")
     nc = (int(sh_order) + 1) ** 2
     E = np.zeros((n, 3))
     E_var = np.zeros((n, 3))
     sh = np.zeros((n, nc, 3))
     rays = 0
     k_req = max(int(n_samples), 1)
-    probe = np.linalg.norm(normals, axis=-1) < 0.5
-    origins = tracer.offset(points, np.where(probe[:, None], 0.0, _unit(gn)))
+    probe = np.ascontiguousarray(np.linalg.norm(normals, axis=-1) < 0.5)
+    origins = np.ascontiguousarray(tracer.offset(points, np.where(probe[:, None], 0.0, _unit(gn))), np.float64)
+    points = np.ascontiguousarray(points)
+    normals = np.ascontiguousarray(normals)
     shadow_tracers = shadow_tracers or {}
     ids = list(light_ids)
+    from uberbake.bake import direct_kernels as K
+
     def jobs():
-        """(light, tracer, sel, u, done) per receiver chunk, in order: the rng is drawn here only."""
+        """(light, tracer, sel, u, done, prep) per receiver chunk, in order: the rng is drawn here only."""
         for done, li in enumerate(ids):
             light = lights[li]
             if light.kind == "dome" and not include_dome:
                 continue
-            if light.kind not in _SAMPLERS and light.kind != "dome":
+            if light.kind not in _KINDS:
                 raise LightError(f"unsupported light kind {light.kind!r}", prim=light.path)
             if not np.any(_light_radiance(light) > 0):
                 continue
             tr = shadow_tracers.get(li, tracer)
+            prep = _light_prep(light, tr)
             lit = _linked(light, receiver_mesh)
             bound = _bound(light)
             if bound is not None:
                 # cull receivers whose hemisphere cannot see the light's bounding sphere
                 c, rb = bound
-                lit &= probe | (((c - points) * normals).sum(-1) > -rb)
+                K.cull_bound(points, normals, probe, np.asarray(c, np.float64), float(rb), lit)
             k = 1 if _is_delta(light) else k_req
             step = max(1, int(chunk_rays) // k)
             for s in range(0, n, step):
@@ -702,8 +608,10 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
                 sel = np.flatnonzero(lit[s:e]) + s
                 if sel.size == 0:
                     continue
-                yield light, tr, sel, sampling.stratified_2d(sel.size, k, rng), None
-            yield None, None, None, None, done + 1       # end of this light: progress
+                u = _draw_strata(sel.size, k, rng)         # drawn even if prep is None
+                if prep is not None:
+                    yield light, tr, sel, u, None, prep
+            yield None, None, None, None, done + 1, None   # end of this light: progress
 
     # chunks run on ray_threads() threads (one chunk's sampling overlaps another's shadow
     # rays); the sums are taken here in chunk order, so the result is the same for any count
@@ -715,10 +623,7 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
         if sel is None:
             continue
         rays += nrays
-        E[sel] += acc[:, 0]
-        sh[sel] += acc[:, 1:]
-        if var is not None:
-            E_var[sel] += var
+        K.scatter_add(E, sh, E_var, sel, acc, var if var is not None else _NO_VAR, var is not None)
     E = np.where(np.isfinite(E), E, 0.0)
     sh = np.where(np.isfinite(sh), sh, 0.0)
     E_var = np.where(np.isfinite(E_var), E_var, 0.0)

@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
-from uberbake.jit import kernel
+from uberbake.jit import kernel, sincos
 
 __all__ = ["uniform", "gather_rays", "front_hits", "footprints", "dense_terms"]
 
@@ -106,9 +106,9 @@ def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted,
                 ua = np.float32(min((u0 - f) / g_div, _ONE_MINUS))
                 z = ua
                 r = np.float32(math.sqrt(max(np.float32(0.0), np.float32(1.0) - ua * ua)))
-            phi = np.float32(2.0 * np.pi * u1)
-            x = r * np.float32(math.cos(phi))
-            y = r * np.float32(math.sin(phi))
+            sn, cs = sincos(2.0 * np.pi * u1)
+            x = r * np.float32(cs)
+            y = r * np.float32(sn)
             dx = x * tx + y * bx + z * nx32
             dy = x * ty + y * by + z * ny32
             dz = x * tz + y * bz + z * nz32

@@ -1,0 +1,701 @@
+"""Compiled shadow-ray kernels of ``direct.direct_light`` (numba, ``uberbake.jit``).
+
+One receiver chunk of one light is two compiled passes around one Embree call:
+
+1. ``emit_<shape>``: for every (receiver, sample) of the chunk, the light sample
+   (direction ``wi`` toward the light, sample point or infinite distance, radiance
+   along ``-wi`` with ShapingAPI, solid-angle pdf, validity), the horizon test and
+   the ray set-up. Active samples are written compacted, receiver-major, straight
+   into the float32 origin / direction / tfar arrays that ``RayTracer.occluded``
+   takes, with the per-ray float64 data the second pass needs.
+2. ``accumulate``: for the unblocked rays, E (cos+ L / (pdf k)), the SH projection
+   (order 0, 1, 2; the coefficient order of ``direct.sh_basis``) and the
+   stratification variance of E (``error.strata_variance`` over the same 2 x 2
+   block contrasts of ``error.contrast_plan``).
+
+The arithmetic is that of the numpy samplers it replaced (tests/test_direct.py keeps
+them as the reference), so results agree to rounding. Uniforms come from the caller
+(``sampling.stratified_2d`` in ``direct_light``'s calling thread); these kernels only
+transform them, so results do not depend on the thread count.
+
+Common arguments (``n`` receivers of the call, ``m`` of the chunk, ``k`` samples):
+points, normals, origins (n, 3) float64; probe (n,) bool; sel (m,) int64 receiver
+indices; u (m, k, 2) float64 uniforms; lp (float64) the shape's parameters (layout
+in ``direct._light_params``); shp (14,) float64 the radiance and shaping
+``[Le0, Le1, Le2, cone?, cutoff, start, focus?, focus, tint0, tint1, tint2, ax0, ax1,
+ax2]`` (``direct._shaping_params``; ax = the light's emission axis); ulp, floor: ``RayTracer.epsilon(p) = max(ulp |p|_inf,
+floor)``. Outputs (at least m k rows): o32, d32 (N, 3) float32, t32 (N,) float32,
+ri (N,) int32 chunk receiver, si (N,) int32 sample, wi (N, 3) float64, lw (N, 3)
+float64 radiance / (pdf k), cosp (N,) float64 max(cos, 0) (0 for probes). Each emit
+kernel returns the number of rays written.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from uberbake.jit import kernel, sincos
+
+_PI = math.pi
+_INV_2PI = 0.5 / math.pi
+_INV_4PI = 0.25 / math.pi
+_INV_PI = 1.0 / math.pi
+_ONE_MINUS_EPS = float(np.nextafter(1.0, 0.0))
+_TFAR_INF = float(np.finfo(np.float32).max / 4)
+
+
+# -- per-sample helpers ---------------------------------------------------------------------
+@kernel
+def _radiance(shp, w0, w1, w2):
+    """Radiance (3 floats) arriving along -w: Le * shaping factor of emission dir -w."""
+    L0, L1, L2 = shp[0], shp[1], shp[2]
+    has_cone = shp[3] != 0.0
+    has_focus = shp[6] != 0.0
+    if not has_cone and not has_focus:
+        return L0, L1, L2
+    c = -(w0 * shp[11] + w1 * shp[12] + w2 * shp[13])
+    if c < -1.0:
+        c = -1.0
+    elif c > 1.0:
+        c = 1.0
+    f0 = 1.0
+    f1 = 1.0
+    f2 = 1.0
+    if has_cone:
+        cutoff, start = shp[4], shp[5]
+        theta = math.acos(c)
+        f = 1.0
+        if cutoff - start > 0.0:
+            x = (theta - start) / (cutoff - start)
+            if x < 0.0:
+                x = 0.0
+            elif x > 1.0:
+                x = 1.0
+            f = 1.0 - x * x * (3.0 - 2.0 * x)
+        if theta > cutoff:
+            f = 0.0
+        f0 = f
+        f1 = f
+        f2 = f
+    if has_focus:
+        ff = abs(c) ** shp[7]
+        f0 = f0 * (shp[8] + (1.0 - shp[8]) * ff)
+        f1 = f1 * (shp[9] + (1.0 - shp[9]) * ff)
+        f2 = f2 * (shp[10] + (1.0 - shp[10]) * ff)
+    return L0 * f0, L1 * f1, L2 * f2
+
+
+@kernel
+def _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, has_x, x0, x1, x2,
+          ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp):
+    """Write sample (r, s) as ray c if it is active; return the next free row."""
+    cos = w0 * nx + w1 * ny + w2 * nz
+    if not pdf > 0.0:
+        return c
+    if not (pr or cos > 0.0):
+        return c
+    if check_L:
+        if not (L0 > 0.0 or L1 > 0.0 or L2 > 0.0):
+            return c
+        if L0 != L0 or L1 != L1 or L2 != L2:
+            return c
+    o32[c, 0] = ox
+    o32[c, 1] = oy
+    o32[c, 2] = oz
+    d32[c, 0] = w0
+    d32[c, 1] = w1
+    d32[c, 2] = w2
+    if has_x:
+        ax = max(max(abs(x0), abs(x1)), abs(x2))
+        ao = max(max(abs(ox), abs(oy)), abs(oz))
+        ex = ulp * ax
+        if not ex >= floor:
+            ex = floor
+        eo = ulp * ao
+        if not eo >= floor:
+            eo = floor
+        eps = 2.0 * ex + eo
+        dx, dy, dz = x0 - ox, x1 - oy, x2 - oz
+        tf = math.sqrt(dx * dx + dy * dy + dz * dz) - eps
+        if tf < 0.0:
+            tf = 0.0
+        t32[c] = tf
+    else:
+        t32[c] = _TFAR_INF
+    ri[c] = r
+    si[c] = s
+    wi[c, 0] = w0
+    wi[c, 1] = w1
+    wi[c, 2] = w2
+    wgt = 1.0 / (pdf * k)
+    lw[c, 0] = L0 * wgt
+    lw[c, 1] = L1 * wgt
+    lw[c, 2] = L2 * wgt
+    cosp[c] = 0.0 if pr else (cos if cos > 0.0 else 0.0)
+    return c + 1
+
+
+@kernel
+def _faces(w0, w1, w2, nx, ny, nz, pr):
+    """Is direction w above the receiver's horizon (always, for a probe)? (``_push``'s test,
+    done early so that samples below the horizon skip the rest of their set-up.)"""
+    return pr or w0 * nx + w1 * ny + w2 * nz > 0.0
+
+
+@kernel
+def _frame(x, y, z):
+    """``sampling.frame_from_normal`` of one unit vector: t, b (3 floats each)."""
+    sign = 1.0 if z >= 0.0 else -1.0
+    a = -1.0 / (sign + z)
+    b_ = x * y * a
+    return (1.0 + sign * x * x * a, sign * b_, -sign * x), (b_, sign + y * y * a, -y)
+
+
+@kernel
+def _to_solid(px, py, pz, x0, x1, x2, n0, n1, n2, area_pdf):
+    """``_area_to_solid`` for one sample: wi (3), dist, pdf, ok."""
+    d0, d1, d2 = x0 - px, x1 - py, x2 - pz
+    dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    q = dist if dist > 0.0 else 1.0
+    w0, w1, w2 = d0 / q, d1 / q, d2 / q
+    cos_l = -(w0 * n0 + w1 * n1 + w2 * n2)
+    ok = cos_l > 1e-12 and dist > 0.0
+    pdf = area_pdf * dist * dist / cos_l if ok else 0.0
+    return w0, w1, w2, dist, pdf, ok
+
+
+# -- spherical rectangles (Urena et al. 2013, after pbrt-v4; as direct._spherical_rect) -------
+@kernel
+def _unit3(a0, a1, a2):
+    n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    q = n if n > 0.0 else 1.0
+    return a0 / q, a1 / q, a2 / q
+
+
+@kernel
+def _cross_unit(a0, a1, a2, b0, b1, b2):
+    return _unit3(a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+
+
+@kernel
+def _angle(a0, a1, a2, b0, b1, b2):
+    """Robust angle between unit vectors a, b."""
+    dot = a0 * b0 + a1 * b1 + a2 * b2
+    if dot < 0.0:
+        s0, s1, s2 = a0 + b0, a1 + b1, a2 + b2
+        h = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2) / 2.0
+        return _PI - 2.0 * math.asin(min(max(h, 0.0), 1.0))
+    s0, s1, s2 = b0 - a0, b1 - a1, b2 - a2
+    h = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2) / 2.0
+    return 2.0 * math.asin(min(max(h, 0.0), 1.0))
+
+
+@kernel
+def _srect_setup(px, py, pz, lp):
+    """Per-receiver set-up: (x0, x1, y0, y1, z0, flip, ga, gb, b0, b1, omega).
+
+    lp[0:3] corner s, lp[3:6] unit rx, lp[6:9] unit ry, lp[9:12] rz, lp[12] |ex|, lp[13] |ey|.
+    """
+    dl0, dl1, dl2 = lp[0] - px, lp[1] - py, lp[2] - pz
+    x0 = dl0 * lp[3] + dl1 * lp[4] + dl2 * lp[5]
+    y0 = dl0 * lp[6] + dl1 * lp[7] + dl2 * lp[8]
+    z0 = dl0 * lp[9] + dl1 * lp[10] + dl2 * lp[11]
+    flip = z0 > 0.0
+    if flip:
+        z0 = -z0
+    x1, y1 = x0 + lp[12], y0 + lp[13]
+    n00, n01, n02 = _cross_unit(x0, y0, z0, x1, y0, z0)          # v00 x v10
+    n10, n11, n12 = _cross_unit(x1, y0, z0, x1, y1, z0)          # v10 x v11
+    n20, n21, n22 = _cross_unit(x1, y1, z0, x0, y1, z0)          # v11 x v01
+    n30, n31, n32 = _cross_unit(x0, y1, z0, x0, y0, z0)          # v01 x v00
+    g0 = _angle(-n00, -n01, -n02, n10, n11, n12)
+    g1 = _angle(-n10, -n11, -n12, n20, n21, n22)
+    g2 = _angle(-n20, -n21, -n22, n30, n31, n32)
+    g3 = _angle(-n30, -n31, -n32, n00, n01, n02)
+    omega = g0 + g1 + g2 + g3 - 2.0 * _PI
+    return x0, x1, y0, y1, z0, flip, g0 + g1 - 2 * _PI, g2 + g3, n02, n22, omega
+
+
+@kernel
+def _srect_point(px, py, pz, lp, st, u0, u1):
+    """Point (3 floats) of the spherical rectangle for uniforms (u0, u1)."""
+    x0, x1, y0, y1, z0, flip, ga, gb, b0, b1, _ = st
+    au = u0 * ga + (u0 - 1) * gb
+    sin_au, cos_au = sincos(au)
+    fu = (cos_au * b0 - b1) / (sin_au if abs(sin_au) > 1e-300 else 1e-300)
+    cu = math.copysign(1.0 / math.sqrt(fu * fu + b0 * b0), fu)
+    if cu < -_ONE_MINUS_EPS:
+        cu = -_ONE_MINUS_EPS
+    elif cu > _ONE_MINUS_EPS:
+        cu = _ONE_MINUS_EPS
+    xu = -(cu * z0) / math.sqrt(max(1e-300, 1 - cu * cu))
+    if xu < x0:
+        xu = x0
+    elif xu > x1:
+        xu = x1
+    dd = math.sqrt(xu * xu + z0 * z0)
+    h0 = y0 / math.sqrt(dd * dd + y0 * y0)
+    h1 = y1 / math.sqrt(dd * dd + y1 * y1)
+    hv = h0 + u1 * (h1 - h0)
+    hv2 = hv * hv
+    yv = hv * dd / math.sqrt(max(1e-300, 1 - hv2)) if hv2 < 1 - 1e-12 else y1
+    zs = -z0 if flip else z0
+    return (px + xu * lp[3] + yv * lp[6] + zs * lp[9],
+            py + xu * lp[4] + yv * lp[7] + zs * lp[10],
+            pz + xu * lp[5] + yv * lp[8] + zs * lp[11])
+
+
+@kernel
+def _uv(u, r, s, ga, gb, ix, iy):
+    """Uniforms of sample (r, s): u[r, s] itself (ga = 0), or ``sampling.stratified_2d``'s
+    jittered ga x gb grid cell (ix, iy) = (s // gb, s % gb) from the jitter u[r, s] (same
+    arithmetic). The caller steps (ix, iy) with ``_next_cell`` (no integer division)."""
+    if ga == 0:
+        return u[r, s, 0], u[r, s, 1]
+    u0 = (ix + u[r, s, 0]) / ga
+    u1 = (iy + u[r, s, 1]) / gb
+    return min(u0, _ONE_MINUS_EPS), min(u1, _ONE_MINUS_EPS)
+
+
+@kernel
+def _next_cell(ix, iy, gb):
+    iy += 1
+    if iy == gb:
+        return ix + 1, 0
+    return ix, iy
+
+
+@kernel
+def strata_u(jitter, ga, gb, out):
+    """out (m, k, 2) float64: the uniforms ``_uv`` reads from jitter (m, k, 2), ga x gb grid."""
+    for r in range(jitter.shape[0]):
+        for s in range(jitter.shape[1]):
+            out[r, s, 0], out[r, s, 1] = _uv(jitter, r, s, ga, gb, s // gb, s % gb)
+
+
+# -- emit kernels ----------------------------------------------------------------------------
+@kernel
+def emit_rect(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+              o32, d32, t32, ri, si, wi, lw, cosp):
+    """Rect light. lp: [s(3), rx(3), ry(3), rz(3), |ex|, |ey|, ex(3), ey(3), n_emit(3), o(3),
+    1/area, ortho, min_omega] (29)."""
+    m, k = u.shape[0], u.shape[1]
+    check_L = shp[3] != 0.0 or shp[6] != 0.0
+    c = 0
+    for r in range(m):
+        g = sel[r]
+        px, py, pz = points[g, 0], points[g, 1], points[g, 2]
+        if not ((px - lp[23]) * lp[20] + (py - lp[24]) * lp[21] + (pz - lp[25]) * lp[22] > 0.0):
+            continue                                   # behind the emitting face
+        ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
+        nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
+        pr = probe[g]
+        spherical = False
+        st = _srect_setup(px, py, pz, lp)
+        if lp[27] != 0.0:
+            spherical = st[10] > lp[28]
+        pdf_s = 1.0 / st[10] if st[10] > 0.0 else 0.0
+        ix, iy = 0, 0
+        for s in range(k):
+            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            ix, iy = _next_cell(ix, iy, gb)
+            if spherical:
+                x0, x1, x2 = _srect_point(px, py, pz, lp, st, u0, u1)
+                d0, d1, d2 = x0 - px, x1 - py, x2 - pz
+                dd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                q = dd if dd > 0.0 else 1.0
+                w0, w1, w2 = d0 / q, d1 / q, d2 / q
+                if not dd > 0.0:
+                    continue
+                if not _faces(w0, w1, w2, nx, ny, nz, pr):
+                    continue
+                pdf = pdf_s
+            else:
+                a, b = u0, u1
+                x0 = lp[0] + a * lp[14] + b * lp[17]
+                x1 = lp[1] + a * lp[15] + b * lp[18]
+                x2 = lp[2] + a * lp[16] + b * lp[19]
+                w0, w1, w2, dd, pdf, ok = _to_solid(px, py, pz, x0, x1, x2, lp[20], lp[21], lp[22], lp[26])
+                if not ok:
+                    continue
+            if check_L:
+                L0, L1, L2 = _radiance(shp, w0, w1, w2)
+            else:
+                L0, L1, L2 = shp[0], shp[1], shp[2]
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, x0, x1, x2,
+                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+    return c
+
+
+@kernel
+def emit_disk(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+              o32, d32, t32, ri, si, wi, lw, cosp):
+    """Disk light. lp: [o(3), m3[0] (3), m3[1] (3), n_emit(3), 1/area, radius] (14)."""
+    m, k = u.shape[0], u.shape[1]
+    check_L = shp[3] != 0.0 or shp[6] != 0.0
+    c = 0
+    for r in range(m):
+        g = sel[r]
+        px, py, pz = points[g, 0], points[g, 1], points[g, 2]
+        if not ((px - lp[0]) * lp[9] + (py - lp[1]) * lp[10] + (pz - lp[2]) * lp[11] > 0.0):
+            continue
+        ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
+        nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
+        pr = probe[g]
+        ix, iy = 0, 0
+        for s in range(k):
+            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            ix, iy = _next_cell(ix, iy, gb)
+            a = 2.0 * u0 - 1.0                  # concentric map (Shirley-Chiu)
+            b = 2.0 * u1 - 1.0
+            if abs(a) > abs(b):
+                rad = a
+                theta = (_PI / 4.0) * (b / a)
+            else:
+                rad = b
+                theta = _PI / 2.0 - (_PI / 4.0) * (a / b) if b != 0.0 else 0.0
+            sn, cs = sincos(theta)
+            qx = rad * cs * lp[13]
+            qy = rad * sn * lp[13]
+            x0 = lp[0] + qx * lp[3] + qy * lp[6]
+            x1 = lp[1] + qx * lp[4] + qy * lp[7]
+            x2 = lp[2] + qx * lp[5] + qy * lp[8]
+            w0, w1, w2, dd, pdf, ok = _to_solid(px, py, pz, x0, x1, x2, lp[9], lp[10], lp[11], lp[12])
+            if not (ok and _faces(w0, w1, w2, nx, ny, nz, pr)):
+                continue
+            if check_L:
+                L0, L1, L2 = _radiance(shp, w0, w1, w2)
+            else:
+                L0, L1, L2 = shp[0], shp[1], shp[2]
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, x0, x1, x2,
+                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+    return c
+
+
+@kernel
+def emit_sphere(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+                o32, d32, t32, ri, si, wi, lw, cosp):
+    """Sphere light, uniform cone of the subtended solid angle. lp: [c(3), R] (4)."""
+    m, k = u.shape[0], u.shape[1]
+    check_L = shp[3] != 0.0 or shp[6] != 0.0
+    R = lp[3]
+    c = 0
+    for r in range(m):
+        g = sel[r]
+        px, py, pz = points[g, 0], points[g, 1], points[g, 2]
+        dc0, dc1, dc2 = lp[0] - px, lp[1] - py, lp[2] - pz
+        d = math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2)
+        if not d > R * (1.0 + 1e-9):
+            continue                                     # inside: it emits outward only
+        a0, a1, a2 = dc0 / d, dc1 / d, dc2 / d
+        sin2 = (R / d) ** 2
+        cos_max = math.sqrt(max(0.0, 1.0 - sin2))
+        omc = sin2 / (1.0 + cos_max)
+        omc = min(max(omc, 0.0), 2.0)
+        if not omc > 0.0:
+            continue                                     # a delta: pdf inf, not a valid sample
+        pdf = _INV_2PI / omc
+        (t0, t1, t2), (b0, b1, b2) = _frame(a0, a1, a2)
+        ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
+        nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
+        pr = probe[g]
+        ix, iy = 0, 0
+        for s in range(k):
+            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            ix, iy = _next_cell(ix, iy, gb)
+            tt = u0 * omc
+            cos_t = 1.0 - tt
+            rr = math.sqrt(max(0.0, tt * (2.0 - tt)))
+            phi = 2.0 * _PI * u1
+            sn, cs = sincos(phi)
+            lx = rr * cs
+            ly = rr * sn
+            w0 = lx * t0 + ly * b0 + cos_t * a0
+            w1 = lx * t1 + ly * b1 + cos_t * a1
+            w2 = lx * t2 + ly * b2 + cos_t * a2
+            if not _faces(w0, w1, w2, nx, ny, nz, pr):
+                continue
+            sin2_t = lx ** 2 + ly ** 2
+            dist = d * cos_t - math.sqrt(max(0.0, R * R - (d * d) * sin2_t))
+            dist = max(dist, 0.0)
+            if check_L:
+                L0, L1, L2 = _radiance(shp, w0, w1, w2)
+            else:
+                L0, L1, L2 = shp[0], shp[1], shp[2]
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True,
+                      px + w0 * dist, py + w1 * dist, pz + w2 * dist,
+                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+    return c
+
+
+@kernel
+def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+                  o32, d32, t32, ri, si, wi, lw, cosp):
+    """Cylinder light (area sampled). lp: [o(3), m3 rows (9), a1(3), a2(3), a1.a1, a1.a2,
+    a2.a2, c02.c02, c02.c01, c01.c01, r, length, 2 pi r length] (27), a = inv(m3).T."""
+    m, k = u.shape[0], u.shape[1]
+    check_L = shp[3] != 0.0 or shp[6] != 0.0
+    r_, ln, jac0 = lp[24], lp[25], lp[26]
+    c = 0
+    for r in range(m):
+        g = sel[r]
+        px, py, pz = points[g, 0], points[g, 1], points[g, 2]
+        ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
+        nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
+        pr = probe[g]
+        ix, iy = 0, 0
+        for s in range(k):
+            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            ix, iy = _next_cell(ix, iy, gb)
+            xl = (u0 - 0.5) * ln
+            phi = 2.0 * _PI * u1
+            sp, cp = sincos(phi)
+            rc, rs = r_ * cp, r_ * sp
+            x0 = lp[0] + xl * lp[3] + rc * lp[6] + rs * lp[9]
+            x1 = lp[1] + xl * lp[4] + rc * lp[7] + rs * lp[10]
+            x2 = lp[2] + xl * lp[5] + rc * lp[8] + rs * lp[11]
+            d0, d1, d2 = x0 - px, x1 - py, x2 - pz           # _to_solid, split at the horizon test
+            dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            q = dist if dist > 0.0 else 1.0
+            w0, w1, w2 = d0 / q, d1 / q, d2 / q
+            if not (dist > 0.0 and _faces(w0, w1, w2, nx, ny, nz, pr)):
+                continue
+            nn = math.sqrt(max(cp * cp * lp[18] + 2.0 * cp * sp * lp[19] + sp * sp * lp[20], 0.0))
+            inv_nn = 1.0 / (nn if nn > 0 else 1.0)
+            n0 = (cp * lp[12] + sp * lp[15]) * inv_nn
+            n1 = (cp * lp[13] + sp * lp[16]) * inv_nn
+            n2 = (cp * lp[14] + sp * lp[17]) * inv_nn
+            cos_l = -(w0 * n0 + w1 * n1 + w2 * n2)
+            if not cos_l > 1e-12:
+                continue
+            jac2 = cp * cp * lp[21] - 2.0 * cp * sp * lp[22] + sp * sp * lp[23]
+            jac = jac0 * math.sqrt(max(jac2, 0.0))
+            area_pdf = 1.0 / jac if jac > 0 else 0.0
+            pdf = area_pdf * dist * dist / cos_l
+            if check_L:
+                L0, L1, L2 = _radiance(shp, w0, w1, w2)
+            else:
+                L0, L1, L2 = shp[0], shp[1], shp[2]
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, x0, x1, x2,
+                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+    return c
+
+
+@kernel
+def emit_distant(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+                 o32, d32, t32, ri, si, wi, lw, cosp):
+    """Distant light: uniform cone around the unit axis toward the light (a delta when
+    1 - cos = 0: the axis, pdf 1). lp: [axis(3), 1 - cos(half angle)] (4)."""
+    m, k = u.shape[0], u.shape[1]
+    check_L = shp[3] != 0.0 or shp[6] != 0.0
+    a0, a1, a2, omc = lp[0], lp[1], lp[2], lp[3]
+    (t0, t1, t2), (b0, b1, b2) = _frame(a0, a1, a2)
+    omc = min(max(omc, 0.0), 2.0)
+    delta = not omc > 0.0
+    pdf = 1.0 if delta else _INV_2PI / omc
+    c = 0
+    for r in range(m):
+        g = sel[r]
+        ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
+        nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
+        pr = probe[g]
+        ix, iy = 0, 0
+        for s in range(k):
+            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            ix, iy = _next_cell(ix, iy, gb)
+            if delta:
+                w0, w1, w2 = a0, a1, a2
+            else:
+                tt = u0 * omc
+                z = 1.0 - tt
+                rr = math.sqrt(max(0.0, tt * (2.0 - tt)))
+                phi = 2.0 * _PI * u1
+                sn, cs = sincos(phi)
+                lx, ly = rr * cs, rr * sn
+                w0 = lx * t0 + ly * b0 + z * a0
+                w1 = lx * t1 + ly * b1 + z * a1
+                w2 = lx * t2 + ly * b2 + z * a2
+            if check_L:
+                L0, L1, L2 = _radiance(shp, w0, w1, w2)
+            else:
+                L0, L1, L2 = shp[0], shp[1], shp[2]
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, False, 0.0, 0.0, 0.0,
+                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+    return c
+
+
+@kernel
+def emit_dome(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+              o32, d32, t32, ri, si, wi, lw, cosp):
+    """Constant dome: the defensive cosine / uniform hemisphere mixture around the normal
+    (``sampling.mixture_hemisphere``), the uniform sphere for probes. lp: [cosine fraction]."""
+    m, k = u.shape[0], u.shape[1]
+    f = min(max(lp[0], 0.0), 1.0)
+    c = 0
+    for r in range(m):
+        g = sel[r]
+        ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
+        nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
+        pr = probe[g]
+        ax, ay, az = (0.0, 0.0, 1.0) if pr else (nx, ny, nz)
+        (t0, t1, t2), (b0, b1, b2) = _frame(ax, ay, az)
+        ix, iy = 0, 0
+        for s in range(k):
+            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            ix, iy = _next_cell(ix, iy, gb)
+            phi = 2.0 * _PI * u1
+            if pr:
+                z = 1.0 - 2.0 * u0
+                rr = math.sqrt(max(0.0, 1.0 - z * z))
+            else:
+                if u0 < f:
+                    ua = min(u0 / max(f, 1e-300), _ONE_MINUS_EPS)
+                    rr = math.sqrt(ua)
+                    z = math.sqrt(max(0.0, 1.0 - ua))
+                else:
+                    ua = min((u0 - f) / max(1.0 - f, 1e-300), _ONE_MINUS_EPS)
+                    z = ua
+                    rr = math.sqrt(max(0.0, 1.0 - z * z))
+            sn, cs = sincos(phi)
+            lx, ly = rr * cs, rr * sn
+            w0 = lx * t0 + ly * b0 + z * ax
+            w1 = lx * t1 + ly * b1 + z * ay
+            w2 = lx * t2 + ly * b2 + z * az
+            if pr:
+                pdf = _INV_4PI
+            else:
+                cw = w0 * ax + w1 * ay + w2 * az
+                pdf = f * cw * _INV_PI + (1.0 - f) * _INV_2PI if cw > 0.0 else 0.0
+            c = _push(c, r, s, w0, w1, w2, pdf, shp[0], shp[1], shp[2], False, False, 0.0, 0.0, 0.0,
+                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+    return c
+
+
+@kernel
+def emit_given(normals, probe, origins, sel, w_in, L_in, pdf_in, valid_in, ulp, floor,
+               o32, d32, t32, ri, si, wi, lw, cosp):
+    """Samples computed elsewhere (textured domes: numpy importance sampling), infinitely far:
+    w_in (m, k, 3) unit dirs, L_in (m, k, 3) radiance, pdf_in (m, k), valid_in (m, k) bool."""
+    m, k = pdf_in.shape[0], pdf_in.shape[1]
+    c = 0
+    for r in range(m):
+        g = sel[r]
+        ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
+        nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
+        pr = probe[g]
+        for s in range(k):
+            if not valid_in[r, s]:
+                continue
+            c = _push(c, r, s, w_in[r, s, 0], w_in[r, s, 1], w_in[r, s, 2], pdf_in[r, s],
+                      L_in[r, s, 0], L_in[r, s, 1], L_in[r, s, 2], True, False, 0.0, 0.0, 0.0,
+                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+    return c
+
+
+# -- accumulation ------------------------------------------------------------------------------
+@kernel
+def _finish_var(var, r, xb, k, idx, mode, norm):
+    """Variance of receiver r's mean from its dense samples xb (k, 3); zeroes xb."""
+    for ch in range(3):
+        if k < 2:
+            var[r, ch] = xb[0, ch] ** 2
+            continue
+        acc = 0.0
+        for b in range(idx.shape[0]):
+            if mode == 4:           # 2 x 2 grid block: (row contrast) of the column pair
+                cb = (xb[idx[b, 0], ch] - xb[idx[b, 2], ch]) - (xb[idx[b, 1], ch] - xb[idx[b, 3], ch])
+            elif mode == 5:         # Latin hypercube: consecutive 4s
+                cb = (xb[idx[b, 0], ch] - xb[idx[b, 1], ch]) - (xb[idx[b, 2], ch] - xb[idx[b, 3], ch])
+            else:                   # pairs
+                cb = xb[idx[b, 0], ch] - xb[idx[b, 1], ch]
+            acc += cb * cb
+        var[r, ch] = acc / norm
+    for s in range(k):
+        xb[s, 0] = 0.0
+        xb[s, 1] = 0.0
+        xb[s, 2] = 0.0
+
+
+@kernel
+def accumulate(nrays, blocked, ri, si, wi, lw, cosp, k, sh_order, do_var, idx, mode, norm,
+               acc, var, xb):
+    """Sums of the unblocked rays into acc (m, 1 + nc, 3) [E, SH...] and var (m, 3).
+
+    blocked (>= nrays,) bool from ``occluded``; ri, si, wi, lw, cosp as the emit kernels
+    wrote them (receiver-major); do_var: compute the variance; idx (n_blocks, g) int64,
+    mode (4 grid block, 5 Latin hypercube 4s, 2 pairs), norm: ``error.contrast_plan``;
+    xb (k, 3) float64 zeroed scratch. acc and var must be zero on entry.
+    """
+    cur = -1
+    for i in range(nrays):
+        if blocked[i]:
+            continue
+        r = ri[i]
+        if r != cur:
+            if cur >= 0 and do_var:
+                _finish_var(var, cur, xb, k, idx, mode, norm)
+            cur = r
+        l0, l1, l2 = lw[i, 0], lw[i, 1], lw[i, 2]
+        cp = cosp[i]
+        acc[r, 0, 0] += cp * l0
+        acc[r, 0, 1] += cp * l1
+        acc[r, 0, 2] += cp * l2
+        acc[r, 1, 0] += 0.282095 * l0
+        acc[r, 1, 1] += 0.282095 * l1
+        acc[r, 1, 2] += 0.282095 * l2
+        if sh_order >= 1:
+            x, y, z = wi[i, 0], wi[i, 1], wi[i, 2]
+            y1 = 0.488603 * y
+            y2 = 0.488603 * z
+            y3 = 0.488603 * x
+            acc[r, 2, 0] += y1 * l0
+            acc[r, 2, 1] += y1 * l1
+            acc[r, 2, 2] += y1 * l2
+            acc[r, 3, 0] += y2 * l0
+            acc[r, 3, 1] += y2 * l1
+            acc[r, 3, 2] += y2 * l2
+            acc[r, 4, 0] += y3 * l0
+            acc[r, 4, 1] += y3 * l1
+            acc[r, 4, 2] += y3 * l2
+            if sh_order >= 2:
+                ys = (1.092548 * x * y, 1.092548 * y * z, 0.315392 * (3.0 * z * z - 1.0),
+                      1.092548 * x * z, 0.546274 * (x * x - y * y))
+                for j in range(5):
+                    acc[r, 5 + j, 0] += ys[j] * l0
+                    acc[r, 5 + j, 1] += ys[j] * l1
+                    acc[r, 5 + j, 2] += ys[j] * l2
+        if do_var:
+            s = si[i]
+            xb[s, 0] = l0 * (cp * k)
+            xb[s, 1] = l1 * (cp * k)
+            xb[s, 2] = l2 * (cp * k)
+    if cur >= 0 and do_var:
+        _finish_var(var, cur, xb, k, idx, mode, norm)
+
+
+@kernel
+def scatter_add(E, sh, E_var, sel, acc, var, do_var):
+    """E[sel] += acc[:, 0]; sh[sel] += acc[:, 1:]; E_var[sel] += var (if do_var); sel unique."""
+    nc = sh.shape[1]
+    for r in range(sel.shape[0]):
+        g = sel[r]
+        for ch in range(3):
+            E[g, ch] += acc[r, 0, ch]
+            if do_var:
+                E_var[g, ch] += var[r, ch]
+        for j in range(nc):
+            for ch in range(3):
+                sh[g, j, ch] += acc[r, 1 + j, ch]
+
+
+@kernel
+def cull_bound(points, normals, probe, c, rb, lit):
+    """lit &= probe | ((c - points) . normals > -rb): receivers whose hemisphere can see the
+    bounding sphere (centre c (3,), radius rb) of a light."""
+    for i in range(points.shape[0]):
+        if lit[i] and not probe[i]:
+            d = ((c[0] - points[i, 0]) * normals[i, 0] + (c[1] - points[i, 1]) * normals[i, 1]
+                 + (c[2] - points[i, 2]) * normals[i, 2])
+            if not d > -rb:
+                lit[i] = False
