@@ -726,3 +726,62 @@ def test_binding_on_a_typeless_ancestor_or_instance_is_found(new_stage):
     UsdShade.MaterialBindingAPI(s.GetPrimAtPath("/G")).UnbindAllBindings()
     UsdShade.MaterialBindingAPI(s.GetPrimAtPath("/World/Chair0")).UnbindAllBindings()
     assert all((m.material == -1).all() for m in read_stage(s).meshes)
+
+
+# ----------------------------------------------------------------------------- compiled kernels (read_kernels)
+
+
+def test_kernel_face_sums_match_numpy_reduceat():
+    # the faceted normal of an n-gon is numpy's reduceat sum of its fan cross products, bit for bit
+    from uberbake.usd_io import read_kernels as rk
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 8, 9, 31, 128, 129, 300, 1000):
+        a = rng.standard_normal((n + 1, 3)) * np.exp(rng.standard_normal((n + 1, 3)) * 4)
+        want = np.add.reduceat(a, np.array([0]), axis=0)[0]
+        got = [a[0, j] + rk._pairwise(a, 1, n, j) for j in range(3)]
+        np.testing.assert_array_equal(got, want, err_msg=str(n))
+
+
+def test_big_ngons_degenerates_and_mixed_normals_match_numpy(new_stage):
+    # a 140-gon (pairwise face sums), collinear fans, a leftHanded mirrored mesh with smooth
+    # normals and a faceted one in one batch: the same as each mesh read alone, and as numpy
+    from uberbake.usd_io import read as rd
+
+    s = new_stage()
+    ang = np.linspace(0, 2 * np.pi, 140, endpoint=False)
+    ring = np.stack([np.cos(ang), np.sin(ang), 0.1 * np.sin(3 * ang)], 1)
+    add_mesh(s, "/Big", ring, [140], list(range(140)), scheme="none")
+    pts = [(0, 0, 0), (1, 0, 0), (2, 0, 0), (1, 1, 0.5), (0, 1, 0)]
+    add_mesh(s, "/Line", pts, [3, 5], [0, 1, 2, 0, 1, 2, 3, 4], scheme="catmullClark")
+    m = add_mesh(s, "/Mirror", pts, [4, 3], [0, 1, 3, 4, 1, 2, 3], scheme="catmullClark")
+    m.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    UsdGeom.Xformable(m).AddScaleOp().Set(Gf.Vec3f(1, -1, 1))
+    together = read_stage(s)
+    by = {x.path: x for x in together.meshes}
+    assert by["/Big"].n_triangles == 138 and by["/Line"].dropped_faces == 1
+    v = by["/Big"].points[by["/Big"].triangles]
+    cr = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    fn = np.add.reduceat(cr, [0], axis=0)[0]
+    np.testing.assert_array_equal(by["/Big"].normals[0, 0], (fn / np.sqrt(np.einsum("i,i", fn, fn))).astype(np.float32))
+    old = rd.BATCH_FACE_VERTICES
+    try:
+        rd.BATCH_FACE_VERTICES = 1
+        alone = read_stage(s)
+    finally:
+        rd.BATCH_FACE_VERTICES = old
+    for a, b in zip(together.meshes, alone.meshes):
+        for f in ("triangles", "normals", "corner_fv", "face_of_triangle", "material"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{a.path}.{f}")
+        assert np.isfinite(a.normals).all()
+        np.testing.assert_allclose(np.linalg.norm(a.normals, axis=-1), 1.0, atol=1e-6)
+
+
+def test_non_finite_authored_normals_fall_back_to_the_triangle_normal(new_stage):
+    s = new_stage()
+    q = unit_quad(s, "/Q")
+    q.CreateNormalsAttr([(0, 0, 1), (np.inf, 0, 0), (0, 0, 1), (np.nan, 0, 1)])
+    q.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    n = read_stage(s).meshes[0].normals
+    assert np.isfinite(n).all()
+    np.testing.assert_array_equal(n.reshape(-1, 3), np.tile([0, 0, 1], (6, 1)))

@@ -146,16 +146,6 @@ def _sanitize(x, lo=None, hi=None):
     return a
 
 
-def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """Normalise rows of (n, 3) ``v``; rows with (near) zero length take ``fallback`` rows."""
-    n = np.sqrt(np.einsum("ij,ij->i", v, v))
-    ok = n > 1e-30
-    if ok.all():
-        return v / n[:, None]
-    fb = np.broadcast_to(fallback, v.shape)
-    return np.where(ok[:, None], v / np.where(ok, n, 1.0)[:, None], fb)
-
-
 # Meshes are batched until their face vertices reach this many (then the batch is read).
 BATCH_FACE_VERTICES = 1 << 22
 _LM_NAMES = (schema.LM_RECEIVE, schema.LM_TEXEL_DENSITY_SCALE, schema.LM_UV_PRIMVAR, schema.LM_CASTS_SHADOWS)
@@ -166,6 +156,8 @@ _LM_DEFAULT = (str(FALLBACKS[schema.LM_RECEIVE]), float(FALLBACKS[schema.LM_TEXE
 _INTERP_CLASS = {"vertex": 0, "varying": 0, "faceVarying": 1, "uniform": 2, "constant": 3}
 _EMPTY_PTS = np.zeros((0, 3))
 _EMPTY_INT = np.zeros(0, dtype=np.int64)
+_EMPTY_N = np.zeros((0, 3), dtype=np.float32)
+_EMPTY_N3 = np.zeros((0, 3, 3), dtype=np.float32)
 _UV_ARRAYS: tuple = ()        # Vt.Vec2fArray, Vec2dArray, Vec2hArray (set on first use; pxr is imported lazily)
 
 
@@ -176,41 +168,35 @@ def _offsets(n: np.ndarray) -> np.ndarray:
     return out
 
 
-def _seg_sum(x: np.ndarray, off: np.ndarray) -> np.ndarray:
-    """Sum of ``x`` over each segment [off[i], off[i+1]) (empty segments give 0), int64 / float."""
-    cs = np.zeros(len(x) + 1, dtype=np.float64 if x.dtype.kind == "f" else np.int64)
-    np.cumsum(x, out=cs[1:])
-    return cs[off[1:]] - cs[off[:-1]]
+class _Stats:
+    """Per-mesh results of ``read_kernels.mesh_stats`` (see there): bad, lo, hi, ntri, uniform,
+    nv (M,) arrays and big (the largest face vertex count)."""
+
+    __slots__ = ("bad", "lo", "hi", "ntri", "uniform", "nv", "big")
 
 
-_CHUNK = 1 << 13        # rows per chunk of the triangle kernels (temporaries stay in cache)
+def _mesh_stats(P, counts, idx, hole, poff, foff, coff) -> _Stats:
+    from uberbake.usd_io import read_kernels as rk
+
+    M = len(poff) - 1
+    s = _Stats()
+    s.bad, s.uniform = np.empty(M, dtype=bool), np.empty(M, dtype=bool)
+    s.lo, s.hi = np.empty((M, 3)), np.empty((M, 3))
+    s.ntri, s.nv = np.empty(M, dtype=np.int64), np.empty(M, dtype=np.int64)
+    s.big = rk.mesh_stats(P, counts, idx, hole, poff, foff, coff, s.bad, s.lo, s.hi, s.ntri, s.uniform, s.nv)
+    return s
 
 
-def _tri_cross(P: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cross products and their squared lengths of triangles ``tri`` (t, 3) int into points ``P``
-    (p, 3) float64: ((t, 3) float64 (p1 - p0) x (p2 - p0), (t,) float64 |cross|^2). The same
-    arithmetic as ``np.cross`` (a1 b2 - a2 b1, ...) and ``einsum('ij,ij->i')``, row by row, in
-    chunks of ``_CHUNK`` triangles (a loop over chunks, not triangles) so the gathered corners stay
-    in cache."""
-    t = len(tri)
-    out = np.empty((t, 3))
-    a2 = np.empty(t)
-    tmp = np.empty(min(t, _CHUNK))
-    for c0 in range(0, t, _CHUNK):
-        tr = tri[c0:c0 + _CHUNK]
-        n = len(tr)
-        p0 = np.take(P, tr[:, 0], axis=0)
-        a = np.take(P, tr[:, 1], axis=0)
-        a -= p0
-        b = np.take(P, tr[:, 2], axis=0)
-        b -= p0
-        o, tm = out[c0:c0 + n], tmp[:n]
-        for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
-            np.multiply(a[:, j], b[:, k], out=o[:, i])
-            np.multiply(a[:, k], b[:, j], out=tm)
-            o[:, i] -= tm
-        np.einsum("ij,ij->i", o, o, out=a2[c0:c0 + n])
-    return out, a2
+def _concat_geometry(jobs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The batch's points (p, 3) float64, faceVertexCounts (F,) int64 and faceVertexIndices
+    (C,) int32 (per-mesh local ids), concatenated in mesh order."""
+    if len(jobs) == 1:
+        j0 = jobs[0]
+        return (np.ascontiguousarray(j0.pts, dtype=np.float64), np.ascontiguousarray(j0.cnt, dtype=np.int64),
+                np.ascontiguousarray(j0.idx, dtype=np.int32))
+    return (np.concatenate([j.pts for j in jobs], dtype=np.float64, casting="unsafe"),
+            np.concatenate([j.cnt for j in jobs], dtype=np.int64, casting="unsafe"),
+            np.concatenate([j.idx for j in jobs], dtype=np.int32, casting="unsafe"))
 
 
 def _size_ok(n: int, interp: str, n_points: int, n_corners: int, n_faces: int) -> bool:
@@ -284,44 +270,16 @@ class _MeshJob:
 class _World:
     """World-space points of a batch's single-placement meshes, for the flat arrays.
 
-    Wp : (p, 3) float64 world points (rows of multi-placement meshes unused); tri_g : (t, 3)
-    batch point ids of each triangle; tri_mat : (t,) int32; toff : (m + 1,) triangle offsets;
-    lo, hi : (m, 3) world AABB of the points each mesh's triangles use (single-placement meshes
-    with triangles; other rows undefined).
+    Wp : (p, 3) float64 world points (rows of multi-placement meshes undefined); tri : (t, 3)
+    int32 local point ids of each triangle (final corner order); tri_mat : (t,) int32; poff,
+    toff : (m + 1,) point / triangle offsets; lo, hi : (m, 3) world AABB of the points each
+    mesh's triangles use (single-placement meshes with triangles; other rows zero).
     """
 
-    __slots__ = ("Wp", "tri_g", "tri_mat", "toff", "lo", "hi")
+    __slots__ = ("Wp", "tri", "tri_mat", "poff", "toff", "lo", "hi")
 
-    @classmethod
-    def build(cls, P, tri_g, poff, toff, A, simple, tri_mat):
-        w = cls()
-        M = len(A)
-        lin, tr = A[:, :3, :3], A[:, 3, :3]
-        n_p = np.diff(poff)
-        t_p = np.repeat(tr, n_p, axis=0) if M > 1 else tr[0]
-        if (lin == np.eye(3)).all():                  # translations only (p @ I == p)
-            Wp = P + t_p
-        else:
-            # p @ A row by row (no BLAS call: small, and BLAS threads only contend here)
-            L = lin[0] if (lin == lin[0]).all() else np.repeat(lin, n_p, axis=0)
-            Wp = t_p + P[:, 0:1] * L[..., 0, :] + P[:, 1:2] * L[..., 1, :] + P[:, 2:3] * L[..., 2, :]
-        used = np.zeros(len(P) + 1, dtype=bool)
-        used[tri_g.reshape(-1)] = True
-        ks = np.flatnonzero(simple & (np.diff(toff) > 0))
-        w.lo = np.zeros((M, 3))
-        w.hi = np.zeros((M, 3))
-        if len(ks):
-            Ws = np.concatenate([Wp, np.zeros((1, 3))])
-            seg = np.stack([poff[ks], poff[ks + 1]], axis=1).reshape(-1)
-            if used[:-1].all():
-                lo_src, hi_src = Ws, Ws
-            else:
-                u = used[:, None]
-                lo_src, hi_src = np.where(u, Ws, np.inf), np.where(u, Ws, -np.inf)
-            w.lo[ks] = np.minimum.reduceat(lo_src, seg, axis=0)[::2]
-            w.hi[ks] = np.maximum.reduceat(hi_src, seg, axis=0)[::2]
-        w.Wp, w.tri_g, w.tri_mat, w.toff = Wp, tri_g, tri_mat, toff
-        return w
+    def __init__(self, Wp, tri, tri_mat, poff, toff, lo, hi):
+        self.Wp, self.tri, self.tri_mat, self.poff, self.toff, self.lo, self.hi = Wp, tri, tri_mat, poff, toff, lo, hi
 
 
 HASH_VERSION = "uberbake-scene-v2"
@@ -514,8 +472,9 @@ class _Reader:
         for prim in it:
             if prim.IsPseudoRoot():
                 continue
-            path = prim.GetPath()
-            purpose = purposes.get(path.GetParentPath(), base_purpose)
+            # purposes holds only the prims whose computed purpose is not base_purpose (so the
+            # common stage without authored purposes makes no path look-ups)
+            purpose = purposes.get(prim.GetPath().GetParentPath(), base_purpose) if purposes else base_purpose
             names = ()
             if prim.IsA(imageable):
                 names = prim.GetAuthoredPropertyNames()
@@ -531,7 +490,8 @@ class _Reader:
                 names = prim.GetAuthoredPropertyNames()
             if not self.any_binding and names and "material:binding" in " ".join(names):
                 self.any_binding = True            # (a superset of the binding names: safe)
-            purposes[path] = purpose
+            if purpose != base_purpose:
+                purposes[prim.GetPath()] = purpose
             if prim.IsInstance():
                 instances.append((prim, purpose))
                 it.PruneChildren()
@@ -541,7 +501,7 @@ class _Reader:
                 meshes.append((prim, purpose, names))
                 continue
             if type_name == "GeomSubset":
-                self.subset_parents.add(path.GetParentPath())
+                self.subset_parents.add(prim.GetPath().GetParentPath())
             if prim.HasAPI(light_api) and not prim.IsA(mesh_t):
                 lights.append(prim)
                 continue
@@ -550,7 +510,7 @@ class _Reader:
             elif type_name in special:
                 others.append(prim)
             elif prim.IsA(gprim) and purpose in RENDER_PURPOSES:
-                self.unsupported.setdefault(str(type_name), []).append(str(path))
+                self.unsupported.setdefault(str(type_name), []).append(str(prim.GetPath()))
         return meshes, instances, lights, others
 
     # -- materials
@@ -979,203 +939,134 @@ class _Reader:
         """Batched geometry checks; the first failing mesh (in order) raises its GeometryError."""
         if not jobs:
             return
-        n_p = np.array([len(j.pts) for j in jobs], dtype=np.int64)
-        n_f = np.array([len(j.cnt) for j in jobs], dtype=np.int64)
-        n_c = np.array([len(j.idx) for j in jobs], dtype=np.int64)
-        bad = self._batch_bad(jobs, _offsets(n_p), _offsets(n_f), _offsets(n_c), n_p, n_c,
-                              np.concatenate([j.pts for j in jobs]) if len(jobs) > 1 else jobs[0].pts,
-                              np.concatenate([j.cnt for j in jobs]) if len(jobs) > 1 else jobs[0].cnt,
-                              np.concatenate([j.idx for j in jobs]) if len(jobs) > 1 else jobs[0].idx)
-        if bad.any():
-            self.validate_mesh(jobs[int(np.argmax(bad))])
+        P, counts, idx = _concat_geometry(jobs)
+        poff, foff, coff = (_offsets(np.array([len(a) for a in arrs], dtype=np.int64))
+                            for arrs in ([j.pts for j in jobs], [j.cnt for j in jobs], [j.idx for j in jobs]))
+        st = _mesh_stats(P, counts, idx, np.zeros(len(counts), dtype=bool), poff, foff, coff)
+        if st.bad.any():
+            self.validate_mesh(jobs[int(np.argmax(st.bad))])
             raise AssertionError("batched geometry check disagrees with validate_mesh")  # pragma: no cover
-
-    @staticmethod
-    def _batch_bad(jobs, poff, foff, coff, n_p, n_c, P, counts, idx):
-        """(M,) bool: mesh fails one of the geometry checks."""
-        M = len(jobs)
-        bad = np.zeros(M, dtype=bool)
-        fin = np.isfinite(P)
-        if not fin.all():
-            bad |= _seg_sum(~fin.all(axis=1), poff) > 0
-        if len(counts) and counts.min() < 0:
-            bad |= _seg_sum(counts < 0, foff) > 0
-        bad |= _seg_sum(counts.astype(np.int64, copy=False), foff) != n_c
-        nz = np.flatnonzero(n_c > 0)
-        if len(nz):
-            lo = np.minimum.reduceat(idx, coff[nz])
-            hi = np.maximum.reduceat(idx, coff[nz])
-            bad[nz] |= (lo < 0) | (hi >= n_p[nz])
-        return bad
 
     def mesh_batch(self, jobs):
         """Triangulate and expand a batch of gathered meshes (module comment above).
 
-        Returns (groups, world): groups[i] = list of dicts with MeshData fields for jobs[i] (one
-        per instance handedness); world = _World for the single-placement meshes' flat arrays.
+        The per-face and per-triangle work runs in the compiled kernels of ``read_kernels`` over
+        the whole batch (one loop per mesh, face and triangle; outputs allocated here, written
+        once). Returns (groups, world): groups[i] = list of dicts with MeshData fields for jobs[i]
+        (one per instance handedness); world = _World for the single-placement meshes' flat
+        arrays (None when there are none).
         """
+        from uberbake.usd_io import read_kernels as rk
+
         M = len(jobs)
         n_p = np.array([len(j.pts) for j in jobs], dtype=np.int64)
         n_f = np.array([len(j.cnt) for j in jobs], dtype=np.int64)
         n_c = np.array([len(j.idx) for j in jobs], dtype=np.int64)
         poff, foff, coff = _offsets(n_p), _offsets(n_f), _offsets(n_c)
-        if M == 1:
-            j0 = jobs[0]
-            P = np.asarray(j0.pts, dtype=np.float64)
-            counts = np.asarray(j0.cnt, dtype=np.int64)
-            idx = j0.idx
-        else:
-            P = np.concatenate([j.pts for j in jobs], dtype=np.float64, casting="unsafe")
-            counts = np.concatenate([j.cnt for j in jobs], dtype=np.int64, casting="unsafe")
-            idx = np.concatenate([j.idx for j in jobs])
+        P, counts, idx = _concat_geometry(jobs)
         F, P_n = len(counts), len(P)
-        it = np.int32 if max(P_n, int(coff[-1])) < 2**31 - 1 else np.int64
 
-        # 1. geometry checks (the first failing mesh raises, with the documented message)
-        bad = self._batch_bad(jobs, poff, foff, coff, n_p, n_c, P, counts, idx)
-        if bad.any():
-            self.validate_mesh(jobs[int(np.argmax(bad))])
+        # 1. geometry checks (the first failing mesh raises, with the documented message);
+        # holes (indices outside the mesh's faces are ignored)
+        hole = np.zeros(F, dtype=bool)
+        for k, j in enumerate(jobs):
+            if j.holes is not None:
+                h = j.holes
+                hole[foff[k] + h[(h >= 0) & (h < n_f[k])]] = True
+        st = _mesh_stats(P, counts, idx, hole, poff, foff, coff)
+        if st.bad.any():
+            self.validate_mesh(jobs[int(np.argmax(st.bad))])
             raise AssertionError("batched geometry check disagrees with validate_mesh")  # pragma: no cover
         hsh = self.mesh_hash
         hsh.feed("points", P)
         hsh.feed("counts", counts)
-        hsh.feed("indices", idx.astype(np.int32, copy=False))       # (an empty mesh's is int64)
+        hsh.feed("indices", idx)
 
-        # 2. fan triangulation of every face of the batch (global face / corner / point ids)
-        hole = None
-        for k, j in enumerate(jobs):
-            if j.holes is not None:
-                if hole is None:
-                    hole = np.zeros(F, dtype=bool)
-                h = j.holes
-                hole[foff[k] + h[(h >= 0) & (h < n_f[k])]] = True
-        valid = counts >= 3
-        if hole is not None:
-            valid &= ~hole
-        all_valid = bool(valid.all())
-        uniform = F > 0 and all_valid and int(counts.min()) == int(counts.max())
-        if uniform:
-            nv = int(counts[0])
-            kk = np.arange(nv - 2, dtype=it)
-            template = np.stack([np.zeros_like(kk), kk + 1, kk + 2], axis=1)
-            corner = (np.arange(F, dtype=it)[:, None, None] * it(nv) + template).reshape(-1, 3)
-            face = np.repeat(np.arange(F, dtype=it), nv - 2)
-            tcount0 = n_f * (nv - 2)
-        else:
-            nv = 0
-            start = (np.cumsum(counts) - counts).astype(it)
-            ntri = np.where(valid, counts - 2, 0)
-            n_tri = int(ntri.sum())
-            face = np.repeat(np.arange(F, dtype=it), ntri)
-            kk = np.arange(n_tri, dtype=it) - np.repeat((np.cumsum(ntri) - ntri).astype(it), ntri)
-            c0 = start[face]
-            corner = np.stack([c0, c0 + kk + 1, c0 + kk + 2], axis=1)
-            tcount0 = _seg_sum(ntri, foff)
-        mesh_of_tri = np.repeat(np.arange(M, dtype=it), tcount0) if M > 1 else None
-        left = np.array([j.left for j in jobs], dtype=bool)
-        if left.any():
-            sel = left[mesh_of_tri] if M > 1 else slice(None)
-            corner[sel] = corner[sel][:, [0, 2, 1]]
-        tri_l = np.take(idx, corner)                          # (t, 3) local point ids
-        tri_g = tri_l if M == 1 else tri_l + np.repeat(poff[:-1].astype(it), tcount0)[:, None]
-
-        # 3. degenerate triangles (zero area in object space) are dropped
-        cross, twice_area2 = _tri_cross(P, tri_g)
+        # 2. fan triangulation, zero-area test (|cross|^2 <= (1e-9 * bbox diagonal)^4 in object
+        # space), materials per triangle: one kernel over the batch
         has_p = np.flatnonzero(n_p > 0)
         ext = np.zeros(M)
         if len(has_p):
-            d = np.maximum.reduceat(P, poff[has_p], axis=0) - np.minimum.reduceat(P, poff[has_p], axis=0)
+            d = st.hi[has_p] - st.lo[has_p]
             ext[has_p] = np.sqrt(np.einsum("ij,ij->i", d, d))
         with np.errstate(over="ignore"):
             thr = np.where(ext > 0, (1e-9 * ext) ** 4, np.inf)
-        keep = twice_area2 > (np.repeat(thr, tcount0) if M > 1 else thr[0])
-        short = counts < 3
-        if hole is not None:
-            short &= ~hole
-        dropped = _seg_sum(short, foff) if short.any() else np.zeros(M, dtype=np.int64)
-        all_kept = bool(keep.all())
-        tri_dropped = np.zeros(M, dtype=bool)
-        if not all_kept:
-            kept_per_face = np.bincount(face[keep], minlength=F)
-            dropped = dropped + _seg_sum(valid & (kept_per_face == 0), foff)
-            tri_dropped = np.bincount(mesh_of_tri[~keep], minlength=M) > 0 if M > 1 else np.array([True])
-            tri_l, tri_g, corner, face, cross = tri_l[keep], tri_g[keep], corner[keep], face[keep], cross[keep]
-            if M > 1:
-                mesh_of_tri = mesh_of_tri[keep]
-        tcount = (np.bincount(mesh_of_tri, minlength=M) if M > 1 else np.array([len(face)])) \
-            if not all_kept else tcount0
-        toff = _offsets(tcount)
-        T = int(toff[-1])
-        mot = mesh_of_tri if M > 1 else np.zeros(T, dtype=it)          # (t,) mesh of each triangle
+        face_mat = np.repeat(np.array([j.mat for j in jobs], dtype=np.int32), n_f)
+        for k, j in enumerate(jobs):
+            for s, m in j.subsets:
+                face_mat[foff[k] + s[(s >= 0) & (s < n_f[k])]] = m
+        left = np.array([j.left for j in jobs], dtype=bool)
+        simple = np.array([len(j.placements) == 1 for j in jobs], dtype=bool)
+        A = np.stack([j.placements[0][0] for j in jobs])               # (M, 4, 4) first placement
+        ident = (A[:, :3, :3] == np.eye(3)).all(axis=(1, 2))
+        trans_only = bool(ident.all())                                 # world = p + t for every mesh
+        neg1 = np.zeros(M, dtype=bool)                                 # swap corners 1 and 2 at once
+        nz = np.flatnonzero(simple & ~ident)
+        if len(nz):
+            neg1[nz] = np.linalg.det(A[nz, :3, :3]) < 0
+        T0 = int(st.ntri.sum())
+        tri = np.empty((T0, 3), dtype=np.int32)
+        face_l = np.empty(T0, dtype=np.int32)
+        corner_fv = np.empty((T0, 3), dtype=np.int32)
+        tri_mat = np.empty(T0, dtype=np.int32)
+        tcount = np.empty(M, dtype=np.int64)
+        dropped = np.empty(M, dtype=np.int64)
+        tri_dropped = np.empty(M, dtype=bool)
 
-        # 4. normals (object space): authored, computed faceted (per face) or smooth (area
-        # weighted per face, summed at the points)
+        # 3. normals (object space): authored (mode 0), computed faceted (1, per face) or smooth
+        # (2, area weighted per face, summed at the points). The kernel computes the face sums
+        # (and writes the faceted normals) mesh by mesh in the numpy reader's sum order:
+        # sequential when every face of the batch has one count and nothing is dropped, else
+        # np.add.reduceat, +0.0 added for faceted meshes that are not all-one-count-and-nothing-
+        # dropped (the sign of zero). Whether anything is dropped is known only at the end, so a
+        # uniform batch is summed sequentially and summed again below if a triangle was dropped.
         mode = np.array([0 if j.nrm is not None else (1 if j.faceted else 2) for j in jobs], dtype=np.int8)
         all_faceted = bool((mode == 1).all())
-        # all faceted: one normal per triangle, broadcast over its corners (a read-only view)
-        normals = None if all_faceted else np.empty((T, 3, 3), dtype=np.float32)
-        if (mode > 0).any():
-            if uniform and all_kept:
-                fn_raw = cross[0::nv - 2].copy()            # sum of each face's nv - 2 triangles, in order
-                for q in range(1, nv - 2):
-                    fn_raw += cross[q::nv - 2]
-            else:
-                fn_raw = np.zeros((F, 3))
-                if T:
-                    first = np.flatnonzero(np.r_[True, face[1:] != face[:-1]])
-                    fn_raw[face[first]] = np.add.reduceat(cross, first, axis=0)
-                # meshes that are not all-one-count-and-nothing-dropped sum from +0.0 (as
-                # np.bincount does): identical values, and the same sign of zero
-                per_mesh_uniform = self._uniform_meshes(counts, valid, foff, n_f) & ~tri_dropped
-                plus0 = ~per_mesh_uniform & (mode == 1)
-                if plus0.any():
-                    fsel = np.repeat(plus0, n_f)
-                    fn_raw[fsel] += 0.0
-        m_tri = np.repeat(mode, tcount) if len(np.unique(mode)) > 1 else None   # only when mixed
-        if (mode == 1).any():
-            fn = _unit_rows(fn_raw, np.array([0.0, 0.0, 1.0])).astype(np.float32)
-            if all_faceted:
-                normals = np.broadcast_to(np.take(fn, face, axis=0)[:, None, :], (T, 3, 3))
-            else:
-                s1 = np.flatnonzero(m_tri == 1)
-                normals[s1] = np.take(fn, face[s1], axis=0)[:, None, :]
-        if (mode != 1).any():
-            s02 = None if (mode != 1).all() else np.flatnonzero(m_tri != 1)
-            g = np.empty((T if s02 is None else len(s02), 3, 3))
-            if (mode == 2).any():
-                # smooth: per-point sum of the face normals of the faces using the point
-                sm_c = np.repeat(mode == 2, n_c)
-                idx_g = idx.astype(np.int64) + np.repeat(poff[:-1], n_c) if M > 1 else idx
-                face_of_corner = np.repeat(np.arange(F), counts)
-                if not sm_c.all():
-                    idx_g, face_of_corner = idx_g[sm_c], face_of_corner[sm_c]
+        if all_faceted:                   # one normal per triangle, broadcast over its corners (read-only)
+            fac, fac3 = np.empty((T0, 3), dtype=np.float32), _EMPTY_N3
+        else:
+            fac, fac3 = _EMPTY_N, np.empty((T0, 3, 3), dtype=np.float32)
+        any_smooth = bool((mode == 2).any())
+        fn_raw = np.zeros((F, 3)) if any_smooth else _EMPTY_PTS
+        nv = st.nv[n_f > 0]
+        seq = bool(F > 0 and st.uniform[n_f > 0].all() and (nv == nv[0]).all())
+        buf = np.empty((max(int(st.big) - 2, 1), 3))
+        Wp = np.empty_like(P) if simple.any() else _EMPTY_PTS
+        wlo, whi = np.zeros((M, 3)), np.zeros((M, 3))
+        used = np.zeros(P_n if simple.any() else 0, dtype=bool)
+        T = rk.fan_triangulate(P, idx, counts, hole, poff, foff, coff, left, neg1, face_mat, thr,
+                               tri, face_l, corner_fv, tri_mat, tcount, dropped, tri_dropped,
+                               mode, seq, st.uniform, buf, fn_raw, any_smooth, fac, fac3, not all_faceted,
+                               A, trans_only, simple, used, Wp, wlo, whi)
+        if T < T0:
+            tri, face_l, corner_fv, tri_mat = tri[:T], face_l[:T], corner_fv[:T], tri_mat[:T]
+            fac, fac3 = (fac[:T], fac3) if all_faceted else (fac, fac3[:T])
+        toff = _offsets(tcount)
+        if seq and tri_dropped.any() and (mode > 0).any():
+            plus0 = ~(st.uniform & ~tri_dropped) & (mode == 1)
+            rk.face_normals(P, tri, face_l, toff, foff, poff, neg1, mode, False, plus0, buf, fn_raw, any_smooth,
+                            fac, fac3, not all_faceted)
+        normals = np.broadcast_to(fac[:, None, :], (T, 3, 3)) if all_faceted else fac3
+        if not all_faceted and (mode != 1).any():
+            vn = _EMPTY_PTS
+            if any_smooth:
                 vn = np.zeros((P_n, 3))
-                for c in range(3):
-                    vn[:, c] = np.bincount(idx_g, weights=fn_raw[face_of_corner, c], minlength=P_n)
-                s2 = np.flatnonzero(m_tri == 2) if s02 is not None or not (mode == 2).all() else None
-                if s2 is None:
-                    np.take(vn, tri_g, axis=0, out=g, mode="clip")
-                else:
-                    pos = np.searchsorted(s02, s2) if s02 is not None else s2
-                    g[pos] = np.take(vn, tri_g[s2], axis=0)
-            if (mode == 0).any():
-                specs = [(k, j.nrm[0], j.nrm[1]) for k, j in enumerate(jobs) if mode[k] == 0]
-                s0, vals = self._per_corner_batch(specs, M, mot, tri_g, corner, face, poff, coff, foff, toff)
-                if s0 is None and s02 is None:
-                    g[:] = vals
-                else:
-                    s0i = np.arange(T) if s0 is None else s0
-                    g[np.searchsorted(s02, s0i) if s02 is not None else s0i] = vals
-            cr = cross if s02 is None else cross[s02]
-            tri_n = _unit_rows(cr, np.array([0.0, 0.0, 1.0]))
-            un = _unit_rows(g.reshape(-1, 3), np.repeat(tri_n, 3, axis=0)).reshape(-1, 3, 3)
-            if s02 is None:
-                normals[:] = un
-            else:
-                normals[s02] = un
+                rk.smooth_point_normals(idx, counts, poff, foff, coff, mode, fn_raw, vn)
+            voff = np.zeros(M, dtype=np.int64)
+            vcls = np.zeros(M, dtype=np.int8)
+            vals = [j.nrm[0] for j in jobs if j.nrm is not None]
+            V = _EMPTY_PTS
+            if vals:
+                V = np.concatenate(vals) if len(vals) > 1 else vals[0]
+                ks0 = np.flatnonzero(mode == 0)
+                voff[ks0] = _offsets(np.array([len(v) for v in vals], dtype=np.int64))[:-1]
+                vcls[ks0] = [_INTERP_CLASS[j.nrm[1]] for j in jobs if j.nrm is not None]
+            rk.corner_normals(P, tri, face_l, corner_fv, toff, poff, neg1, mode, vn, np.ascontiguousarray(V),
+                              voff, vcls, normals)
 
-        # 5. UV sets, per name over the meshes that have it
+        # 4. UV sets, per name over the meshes that have it (per corner, float32, finite)
         uv_out = {}
+        uv_hash = None
         order = []
         for k, j in enumerate(jobs):
             for name, v, interp in j.uvs:
@@ -1185,49 +1076,31 @@ class _Reader:
                 uv_out[name].append((k, v, interp))
         for name in order:
             specs = uv_out[name]
-            s, vals = self._per_corner_batch(specs, M, mot, tri_g, corner, face, poff, coff, foff, toff)
-            vals = vals.astype(np.float32, copy=False)
-            if not np.isfinite(vals).all():
-                vals = _sanitize(vals).astype(np.float32)
-            ks = np.array([k for k, _, _ in specs])
-            uv_out[name] = (vals, _offsets(tcount[ks]), {int(k): i for i, k in enumerate(ks)}, s)
+            ks = np.array([k for k, _, _ in specs], dtype=np.int64)
+            vals = [v for _, v, _ in specs]
+            with np.errstate(over="ignore"):              # too large for float32: inf, then 0 below
+                V = np.concatenate(vals, dtype=np.float32) if len(vals) > 1 else np.asarray(vals[0], dtype=np.float32)
+            voff = _offsets(np.array([len(v) for v in vals], dtype=np.int64))
+            vcls = np.array([_INTERP_CLASS[i] for _, _, i in specs], dtype=np.int8)
+            soff = _offsets(tcount[ks])
+            out = np.empty((int(soff[-1]), 3, V.shape[1]), dtype=np.float32)
+            rk.corner_gather(tri, face_l, corner_fv, toff, ks, np.ascontiguousarray(V), voff, vcls, out)
+            uv_out[name] = (out, soff, {int(k): i for i, k in enumerate(ks)})
+            if len(order) == 1 and all(v.dtype == np.float32 for v in vals):
+                uv_hash = V                 # the batch's part of the "uv" hash stream, as one array
 
-        # 6. materials per triangle: the mesh's, then GeomSubset overrides per face
-        face_mat = np.repeat(np.array([j.mat for j in jobs], dtype=np.int32), n_f)
-        for k, j in enumerate(jobs):
-            for s, m in j.subsets:
-                face_mat[foff[k] + s[(s >= 0) & (s < n_f[k])]] = m
-        tri_mat = np.take(face_mat, face)
+        # 5. mesh lights (their own batch) and lightmap settings
         for k, j in enumerate(jobs):
             if j.mesh_light:
-                path = j.path
-                self.mesh_light_prims.add(path)
+                self.mesh_light_prims.add(j.path)
                 sl = slice(toff[k], toff[k + 1])
-                tri_mat[sl] = self.mesh_light_material(j.prim, j.binding, tri_mat[sl], P[tri_g[sl]] if M > 1
-                                                       else P[tri_g], j.placements)
+                tri_mat[sl] = self.mesh_light_material(j.prim, j.binding, tri_mat[sl], P[tri[sl] + poff[k]],
+                                                       j.placements)
             if j.lm is None:
                 j.lm = self.lightmap_settings(j.prim, j.names)
 
-        # 7. local ids, handedness of single-placement meshes, split into per-mesh views
-        simple = np.array([len(j.placements) == 1 for j in jobs], dtype=bool)
-        A = np.stack([j.placements[0][0] for j in jobs])               # (M, 4, 4) first placement
-        neg1 = simple & (np.linalg.det(A[:, :3, :3]) < 0)
-        if M > 1:
-            corner_fv = (corner - np.repeat(coff[:-1].astype(it), tcount)[:, None]).astype(np.int32, copy=False)
-            face_l = (face - np.repeat(foff[:-1].astype(it), tcount)).astype(np.int32, copy=False)
-        else:
-            corner_fv, face_l = corner.astype(np.int32), face.astype(np.int32)
-        triangles = tri_l.astype(np.int32, copy=False)
-        if neg1.any():
-            ft = np.repeat(neg1, tcount)
-            sw = [0, 2, 1]
-            # tri_g may be triangles; broadcast (faceted) normals are the same at every corner
-            for a in {id(a): a for a in (triangles, corner_fv, normals, tri_g) if a.flags.writeable}.values():
-                a[ft] = a[ft][:, sw]
-            for vals, _, _, s in uv_out.values():
-                fs = ft if s is None else ft[s]
-                vals[fs] = vals[fs][:, sw]
-        self._hash_batch(jobs, face_mat, A, simple)
+        # 6. split into per-mesh views
+        self._hash_batch(jobs, face_mat, A, simple, uv_hash)
         toff_l = toff.tolist()
         poff_l = poff.tolist()
         dropped_l, n_c_l, simple_l = dropped.tolist(), n_c.tolist(), simple.tolist()
@@ -1236,12 +1109,12 @@ class _Reader:
             t0, t1 = toff_l[k], toff_l[k + 1]
             uv_sets = {}
             for name, _, _ in j.uvs:
-                vals, soff, pos, _ = uv_out[name]
+                vals, soff, pos = uv_out[name]
                 i = pos[k]
                 uv_sets[name] = vals[soff[i]:soff[i + 1]]
             receive, dens, lm_uv, casts = j.lm
             nd = dropped_l[k]
-            base = dict(points=P[poff_l[k]:poff_l[k + 1]], triangles=triangles[t0:t1],
+            base = dict(points=P[poff_l[k]:poff_l[k + 1]], triangles=tri[t0:t1],
                         face_of_triangle=face_l[t0:t1], normals=normals[t0:t1], uv_sets=uv_sets,
                         material=tri_mat[t0:t1], receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv,
                         casts_shadows=casts, dropped_faces=nd, corner_fv=corner_fv[t0:t1],
@@ -1255,20 +1128,25 @@ class _Reader:
                 groups.append([base])
             else:
                 groups.append(_handedness_groups(base, j.placements))
-        world = _World.build(P, tri_g, poff, toff, A, simple, tri_mat) if simple.any() else None
+        world = _World(Wp, tri, tri_mat, poff, toff, wlo, whi) if simple.any() else None
         return groups, world
 
-    def _hash_batch(self, jobs, face_mat, A, simple):
+    def _hash_batch(self, jobs, face_mat, A, simple, uv_hash=None):
         """Feed the rest of a batch's authored inputs to ``mesh_hash`` (points, counts and
-        indices are fed as soon as they are checked) and append one meta tuple per mesh."""
+        indices are fed as soon as they are checked) and append one meta tuple per mesh.
+        ``uv_hash``: the concatenation of every mesh's UV arrays in mesh order when the batch has
+        one UV set name and float32 values (the same bytes as feeding them one by one)."""
         hsh = self.mesh_hash
+        if uv_hash is not None:
+            hsh.feed("uv", uv_hash, later=True)
         for j in jobs:
             if j.holes is not None:
                 hsh.feed("holes", j.holes, later=True)
             if j.nrm is not None:
                 hsh.feed("normals", j.nrm[0], later=True)
-            for _name, v, _interp in j.uvs:
-                hsh.feed("uv", v, later=True)
+            if uv_hash is None:
+                for _name, v, _interp in j.uvs:
+                    hsh.feed("uv", v, later=True)
             pl = j.placements
             hsh.meta.append((j.spath, j.pkey, len(j.pts), len(j.cnt), len(j.idx),
                              0 if j.holes is None else len(j.holes), j.left, j.faceted,
@@ -1279,71 +1157,6 @@ class _Reader:
         hsh.feed("instances", A if simple.all() else np.concatenate(
             [np.stack([m for m, _ in j.placements]) for j in jobs]))
         hsh.flush()
-
-    @staticmethod
-    def _uniform_meshes(counts, valid, foff, n_f):
-        """(M,) bool: the mesh has faces, all valid and all with the same vertex count."""
-        M = len(n_f)
-        out = np.zeros(M, dtype=bool)
-        nz = np.flatnonzero(n_f > 0)
-        if len(nz):
-            lo = np.minimum.reduceat(counts, foff[nz])
-            hi = np.maximum.reduceat(counts, foff[nz])
-            out[nz] = (lo == hi) & (_seg_sum(~valid, foff)[nz] == 0)
-        return out
-
-    @staticmethod
-    def _per_corner_batch(specs, M, mot, tri_g, corner, face, poff, coff, foff, toff):
-        """Gather a primvar to per-corner values over the triangles of the meshes in ``specs``.
-
-        specs : list of (mesh k, values (n, d), interpolation) in mesh order, sizes already
-            checked. Returns (sel, (n_sel, 3, d)): sel = None when every mesh of the batch is in
-            specs (all triangles, in order), else the (n_sel,) triangle ids, ascending.
-        """
-        ks = np.array([k for k, _, _ in specs], dtype=np.int64)
-        vals = [v for _, v, _ in specs]
-        V = np.concatenate(vals) if len(vals) > 1 else vals[0]
-        voff = _offsets(np.array([len(v) for v in vals], dtype=np.int64))
-        cls = np.array([_INTERP_CLASS[i] for _, _, i in specs], dtype=np.int8)
-        everyone = len(ks) == M
-        if everyone:
-            sel, n_sel, m_sel = None, int(toff[-1]), mot
-        else:
-            in_set = np.zeros(M, dtype=bool)
-            in_set[ks] = True
-            sel = np.flatnonzero(in_set[mot])
-            n_sel, m_sel = len(sel), mot[sel]
-        out = np.empty((n_sel, 3) + V.shape[1:], dtype=V.dtype)
-        # per mesh: where its values start in V minus where its points/corners/faces start
-        adj = np.zeros(M, dtype=np.int64)
-        base_off = np.stack([poff[:-1], coff[:-1], foff[:-1], np.zeros(M, np.int64)])   # by class
-        adj[ks] = voff[:-1] - base_off[cls, ks]
-        kcls = np.full(M, -1, dtype=np.int8)
-        kcls[ks] = cls
-        for c in np.unique(cls):
-            if len(np.unique(cls)) == 1:
-                rows, tri = slice(None), (slice(None) if sel is None else sel)
-                mesh = m_sel
-            else:
-                rows = np.flatnonzero(kcls[m_sel] == c)
-                tri = rows if sel is None else sel[rows]
-                mesh = m_sel[rows]
-            a = adj[mesh] if adj.any() else None
-            if c == 0:                                           # vertex / varying
-                src = tri_g[tri]
-            elif c == 1:                                         # faceVarying
-                src = corner[tri]
-            elif c == 2:                                         # uniform
-                src = np.repeat(face[tri][:, None], 3, axis=1)
-            else:                                                # constant
-                src = np.zeros((len(mesh), 3), dtype=np.int64)
-            if a is not None:
-                src = src + a[:, None]
-            if isinstance(rows, slice):
-                np.take(V, src, axis=0, out=out, mode="clip")
-            else:
-                out[rows] = np.take(V, src, axis=0)
-        return sel, out
 
     def read_meshes(self, jobs, report):
         """Read every mesh job in order; returns (groups per job, list of _World per job or None).
@@ -1618,6 +1431,8 @@ def _flat_arrays(mesh_records, flat_src, counts) -> dict:
     """The flat ray-tracing arrays of ``BakeScene`` (docs/reader.md, "Flat arrays"): mesh by mesh,
     instance by instance, triangle by triangle. Returns name -> array (tri_vertices (T, 3, 3)
     float64 world corners; tri_mesh, tri_local, tri_instance, tri_material (T,) int32)."""
+    from uberbake.usd_io import read_kernels as rk
+
     T = int(sum(counts))
     tri_vertices = np.empty((T, 3, 3), dtype=np.float64)
     tri_mesh = np.empty(T, dtype=np.int32)
@@ -1626,18 +1441,9 @@ def _flat_arrays(mesh_records, flat_src, counts) -> dict:
     tri_material = np.empty(T, dtype=np.int32)
     rec_off = _offsets(np.asarray(counts, dtype=np.int64)).tolist()
     for w, ks, rr in _runs(flat_src):
-        i, j = rr.start, rr.stop
-        t0, t1 = int(w.toff[ks[0]]), int(w.toff[ks[-1] + 1])
-        n = t1 - t0
-        o = rec_off[i]
-        sl = slice(o, o + n)
-        np.take(w.Wp, w.tri_g[t0:t1], axis=0, out=tri_vertices[sl], mode="clip")
-        cnt = np.asarray(counts[i:j])
-        tri_mesh[sl] = np.repeat(np.arange(i, j, dtype=np.int32), cnt)
-        starts = np.asarray(w.toff[ks]) - t0
-        tri_local[sl] = np.arange(n, dtype=np.int32) - np.repeat(starts.astype(np.int32), cnt)
-        tri_instance[sl] = 0
-        tri_material[sl] = w.tri_mat[t0:t1]
+        rk.flat_gather(w.Wp, w.tri, w.poff, w.toff, w.tri_mat, np.array(ks, dtype=np.int64),
+                       np.arange(rr.start, rr.stop, dtype=np.int32), tri_vertices, tri_mesh, tri_local,
+                       tri_instance, tri_material, rec_off[rr.start])
     for i, src in enumerate(flat_src):
         if src is not None:
             continue
@@ -1656,8 +1462,6 @@ def _flat_arrays(mesh_records, flat_src, counts) -> dict:
         tri_material[sl] = np.tile(m.material, k)
     return dict(tri_vertices=tri_vertices, tri_mesh=tri_mesh, tri_local=tri_local, tri_instance=tri_instance,
                 tri_material=tri_material)
-
-
 
 
 def _asset_path(stage, instance_path: str, proto_mesh_path: str, proto_root: str) -> str | None:
