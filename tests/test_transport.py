@@ -636,3 +636,42 @@ def test_sources_false_propagates_only_the_given_light():
     r = solve_bounces(t, np.full((n, 3), 0.5), zero, max_bounces=3, tolerance=0.0)
     assert np.allclose(r.E_total, 2.0)
     assert not project_sh(t, zero, np.zeros((n, 4, 3)), sources=False).any()
+
+
+@pytest.mark.parametrize("probe_bounces", [0, 1, 2])
+def test_regional_solve_matches_dense_series(furnace, probe_bounces):
+    # a light set's series expansion on the rows it reaches only (lightsets.RegionalTransport)
+    # equals the dense one (solve_bounces without the transport's own sources), row for row;
+    # its SH projection equals project_sh's; rows it does not reach are zero in both
+    from uberbake.bake.lightsets import RegionalTransport
+    scene, atlas, texels, tr = furnace
+    reg = RegionalTransport(tr)
+    rng = np.random.default_rng(4)
+    rows0 = np.sort(rng.choice(texels.n, 7, replace=False))
+    E0 = rng.random((7, 3))
+    dense0 = np.zeros((texels.n, 3))
+    dense0[rows0] = E0
+    for K in (1, 3):
+        D, E_tot, E_probe, L_out, done = reg.solve(texels.albedo, rows0, E0, max_bounces=K, tolerance=0.0,
+                                                   probe_bounces=probe_bounces)
+        want = solve_bounces(tr, texels.albedo, dense0, max_bounces=K, tolerance=0.0, sources=False)
+        got = np.zeros((texels.n, 3))
+        got[D] = E_tot
+        np.testing.assert_allclose(got, want.E_total, rtol=1e-12, atol=1e-15)
+        assert done == want.bounces_done
+        pb = min(probe_bounces, K)
+        wp = solve_bounces(tr, texels.albedo, dense0, max_bounces=pb, tolerance=0.0, sources=False).E_total
+        gp = np.zeros((texels.n, 3))
+        gp[D] = E_probe
+        np.testing.assert_allclose(gp, wp, rtol=1e-12, atol=1e-15)
+        # SH: direct SH on a few rows + the operator's SH channels applied to L_out
+        dsh = rng.random((3, 4, 3))
+        rows_d = np.sort(rng.choice(texels.n, 3, replace=False))
+        sh_rows, sh = reg.project_sh(D, L_out, rows_d, dsh)
+        full_d = np.zeros((texels.n, 4, 3))
+        full_d[rows_d] = dsh
+        want_sh = project_sh(tr, want.L_out, full_d, sources=False)
+        got_sh = np.zeros_like(want_sh)
+        got_sh[sh_rows] = sh
+        np.testing.assert_allclose(got_sh, want_sh, rtol=1e-10, atol=1e-12)
+    assert (reg._acc == 0).all() and (reg._scratch() == 0).all()      # scratch left clean

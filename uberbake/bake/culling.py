@@ -96,17 +96,35 @@ def direct_culled(lights, light_ids, tracer, points, normals, receiver_mesh, *, 
 
     Returns (E (n, 3), sh (n, nc, 3), rays, sampled receiver-light pairs, E_var (n, 3)
     the estimator variance of E, see uberbake/bake/error.py). ``reach_rays``: rays of
-    each light's `light_reach` box (None: ``REACH_RAYS``; 0: no box).
+    each light's `light_reach` box (None: ``REACH_RAYS``; 0: no box). `direct_culled_rows`
+    gives the same values on the lit rows only.
     """
+    points = np.asarray(points, np.float64)
+    n = points.shape[0]
+    nc = (sh_order + 1) ** 2
+    rows, E_r, sh_r, rays, pairs, var_r = direct_culled_rows(
+        lights, light_ids, tracer, points, normals, receiver_mesh, n_samples=n_samples, rng=rng,
+        shadow_tracers=shadow_tracers, sh_order=sh_order, geo_normals=geo_normals, cull=cull,
+        reach_rays=reach_rays)
+    E = np.zeros((n, 3))
+    sh = np.zeros((n, nc, 3))
+    E_var = np.zeros((n, 3))
+    E[rows], sh[rows], E_var[rows] = E_r, sh_r, var_r
+    return E, sh, rays, pairs, E_var
+
+
+def direct_culled_rows(lights, light_ids, tracer, points, normals, receiver_mesh, *, n_samples, rng,
+                       shadow_tracers=None, sh_order=1, geo_normals=None, cull=CULL, reach_rays=None):
+    """`direct_culled` on the receivers some light was sampled for: (rows (m,) int64 sorted,
+    E (m, 3), sh (m, nc, 3), rays, pairs, E_var (m, 3)); every other receiver gets zeros.
+    No array of the full receiver count is written, so a light set's cost follows its region."""
     from uberbake.bake.direct import direct_light
 
     points = np.asarray(points, np.float64)
     normals = np.asarray(normals, np.float64)
     n = points.shape[0]
     nc = (sh_order + 1) ** 2
-    E = np.zeros((n, 3))
-    sh = np.zeros((n, nc, 3))
-    E_var = np.zeros((n, 3))
+    parts = []
     rays = 0
     pairs = 0
     shadow_tracers = shadow_tracers or {}
@@ -138,10 +156,17 @@ def direct_culled(lights, light_ids, tracer, points, normals, receiver_mesh, *, 
                          np.asarray(receiver_mesh)[cand], n_samples=n_samples, rng=rng,
                          shadow_tracers=shadow_tracers, sh_order=sh_order,
                          geo_normals=None if geo_normals is None else gn[cand], include_dome=False)
-        E[cand] += d.E
-        sh[cand] += d.sh[:, :nc]
-        if getattr(d, "E_var", None) is not None:
-            E_var[cand] += d.E_var
+        parts.append((cand, d))
         rays += int(d.rays)
         pairs += int(cand.size)
-    return E, sh, rays, pairs, E_var
+    rows = np.unique(np.concatenate([c for c, _ in parts])) if parts else np.zeros(0, np.int64)
+    E = np.zeros((rows.size, 3))
+    sh = np.zeros((rows.size, nc, 3))
+    E_var = np.zeros((rows.size, 3))
+    for cand, d in parts:                 # in light order: the sums of direct_culled, row by row
+        at = np.searchsorted(rows, cand)
+        E[at] += d.E
+        sh[at] += d.sh[:, :nc]
+        if getattr(d, "E_var", None) is not None:
+            E_var[at] += d.E_var
+    return rows.astype(np.int64), E, sh, rays, pairs, E_var

@@ -245,69 +245,109 @@ class RegionalTransport:
     # above this fraction of all receivers the plain full product is cheaper
     FULL_FRACTION = 0.25
 
-    def gather(self, rows: np.ndarray, L_out: np.ndarray, channels) -> np.ndarray:
-        """(len(rows), n_sel, 3): the operator applied to L_out for these receivers only."""
+    def _scratch(self):
+        """The (n_texels + 1, 3) float32 radiance vector gathers read; zero between calls."""
+        if getattr(self, "_L32", None) is None:
+            self._L32 = np.zeros((self.t.n_texels + 1, 3), np.float32)
+        return self._L32
+
+    def gather(self, rows: np.ndarray, texels: np.ndarray, L_vals: np.ndarray, channels) -> np.ndarray:
+        """(len(rows), n_sel, 3): the operator applied, for receivers ``rows`` only, to the
+        outgoing radiance that is ``L_vals`` (m, 3) on ``texels`` (m,) and zero elsewhere."""
         t, N = self.t, self.N
-        if rows.size > self.FULL_FRACTION * t.n_receivers:
-            return t.apply(L_out, channels)[rows]
-        L = np.zeros((t.n_texels + 1, 3), np.float32)
-        L[:-1] = L_out
-        w = t.ray_w[:, channels, :] if not isinstance(channels, int) else t.ray_w[:, channels:channels + 1, :]
-        out = np.empty((rows.size, w.shape[1], 3))
-        step = max(1, (1 << 18) // N)
-        for a in range(0, rows.size, step):
-            r = rows[a:a + step]
-            ray_rows = (r[:, None] * N + np.arange(N)[None, :]).ravel()
-            Lr = t.B[ray_rows] @ L
-            out[a:a + r.size] = np.matmul(w[r], Lr.reshape(r.size, N, 3))
-        return out
+        L = self._scratch()
+        L[texels] = L_vals
+        try:
+            if rows.size > self.FULL_FRACTION * t.n_receivers:
+                return t.apply_padded(L, channels)[rows]
+            w = t.ray_w[:, channels, :] if not isinstance(channels, int) else t.ray_w[:, channels:channels + 1, :]
+            out = np.empty((rows.size, w.shape[1], 3))
+            step = max(1, (1 << 18) // N)
+            for a in range(0, rows.size, step):
+                r = rows[a:a + step]
+                ray_rows = (r[:, None] * N + np.arange(N)[None, :]).ravel()
+                Lr = t.B[ray_rows] @ L
+                out[a:a + r.size] = np.matmul(w[r], Lr.reshape(r.size, N, 3))
+            return out
+        finally:
+            L[texels] = 0.0
 
-    def solve(self, albedo, E0, *, max_bounces: int, tolerance: float, probe_bounces: int = 2):
-        """Series expansion of E0 (n, 3) (a contribution's own direct light; no transport sources).
+    def solve(self, albedo, rows0, E0, *, max_bounces: int, tolerance: float, probe_bounces: int = 2):
+        """Series expansion of a contribution's own direct light E0 (m, 3) on receivers
+        ``rows0`` (sorted, unique; zero elsewhere), touching only the rows it reaches.
 
-        Returns (E_total, E_probe (direct + probe_bounces bounces), L_out, bounces_done).
+        Returns (D (k,) sorted rows reached, E_total (k, 3), E_probe (k, 3) direct +
+        probe_bounces bounces, L_out (k, 3), bounces_done); zero on every row not in D.
         """
-        rho_pi = np.asarray(albedo, np.float64) / np.pi
-        total = np.array(E0, np.float64, copy=True)
-        probe = total.copy() if probe_bounces == 0 else None
-        # the bounce lives on ``supp`` only: each bounce's support is within the rows the
-        # previous one reached, so no step scans the whole level
-        supp = np.flatnonzero(np.any(total > 0, axis=1))
-        vals = total[supp]
+        n = self.t.n_receivers
+        rows0 = np.asarray(rows0, np.int64)
+        E0 = np.asarray(E0, np.float64).reshape(-1, 3)
+        if getattr(self, "_acc", None) is None:
+            self._acc = np.zeros((n, 3))
+        acc = self._acc                      # zero outside the rows touched by this call
+        acc[rows0] = E0
+        touched = [rows0]
+        pos = np.any(E0 > 0, axis=1)
+        supp, vals = rows0[pos], E0[pos]
         so_far = float(vals.sum())
+        rho_pi = None
+        probe = (rows0, E0.copy()) if probe_bounces == 0 else None
         done = 0
-        L = np.zeros_like(total)
-        for k in range(int(max_bounces)):
-            L[supp] = rho_pi[supp] * vals
-            rows = self.rows_seeing(supp)
-            L_prev = supp
-            if rows.size:
-                new_vals = self.gather(rows, L, 0)[:, 0]
-            else:
-                new_vals = np.zeros((0, 3))
-            L[L_prev] = 0.0
-            done += 1
-            total[rows] += new_vals
-            keep = np.any(new_vals > 0, axis=1)
-            supp, vals = rows[keep], new_vals[keep]
-            if k + 1 == probe_bounces:
-                probe = total.copy()
-            e = float(new_vals.sum())
-            if so_far <= 0 or e <= tolerance * so_far or supp.size == 0:
-                break
-            so_far += e
+        try:
+            for k in range(int(max_bounces)):
+                rho = np.asarray(albedo[supp], np.float64) / np.pi
+                rows = self.rows_seeing(supp)
+                new_vals = self.gather(rows, supp, rho * vals, 0)[:, 0] if rows.size else np.zeros((0, 3))
+                done += 1
+                acc[rows] += new_vals
+                touched.append(rows)
+                keep = np.any(new_vals > 0, axis=1)
+                supp, vals = rows[keep], new_vals[keep]
+                if k + 1 == probe_bounces:
+                    pr = np.unique(np.concatenate(touched))
+                    probe = (pr, acc[pr].copy())
+                e = float(new_vals.sum())
+                if so_far <= 0 or e <= tolerance * so_far or supp.size == 0:
+                    break
+                so_far += e
+            D = np.unique(np.concatenate(touched))
+            E_tot = acc[D].copy()
+        finally:
+            for r in touched:
+                acc[r] = 0.0
         if probe is None:
-            probe = total.copy()
-        return total, probe, rho_pi * total, done
+            E_probe = E_tot.copy()
+        else:
+            E_probe = np.zeros_like(E_tot)
+            E_probe[np.searchsorted(D, probe[0])] = probe[1]
+        rho_pi = np.asarray(albedo[D], np.float64) / np.pi
+        return D, E_tot, E_probe, rho_pi * E_tot, done
 
-    def project_sh(self, L_out, direct_sh):
-        """Incident-radiance SH = direct_sh + the operator's SH channels applied to L_out (regional)."""
-        out = np.array(direct_sh, np.float64, copy=True)
+    def project_sh(self, D, L_out, rows_d, direct_sh):
+        """Incident-radiance SH = direct SH (``direct_sh`` (m, nc', 3) on ``rows_d``) + the
+        operator's SH channels applied to L_out (``L_out`` (k, 3) on ``D``), on the rows where
+        either is non-zero: returns (rows (r,) sorted, sh (r, max(nc, nc'), 3))."""
         nc = self.t.n_channels - 1
-        rows = self.rows_seeing(np.flatnonzero(np.any(L_out > 0, axis=1)))
+        direct_sh = np.asarray(direct_sh, np.float64)
+        lit = np.any(L_out > 0, axis=1)
+        rows = self.rows_seeing(D[lit])
+        out_rows = np.union1d(np.asarray(rows_d, np.int64), rows).astype(np.int64)
+        out = np.zeros((out_rows.size, max(nc, direct_sh.shape[1]), 3))
+        out[np.searchsorted(out_rows, rows_d), :direct_sh.shape[1]] = direct_sh
         if rows.size:
-            out[rows, :nc] += self.gather(rows, L_out, slice(1, None))
-        return out
+            out[np.searchsorted(out_rows, rows), :nc] += self.gather(rows, D[lit], L_out[lit], slice(1, None))
+        return out_rows, out
+
+
+def _on(rows, vals, where):
+    """Values (len(where), ...) of a sparse (rows sorted, vals) vector at rows ``where``
+    (zero where it has no row)."""
+    out = np.zeros((len(where),) + vals.shape[1:], vals.dtype)
+    if rows.size and len(where):
+        at = np.minimum(np.searchsorted(rows, where), rows.size - 1)
+        hit = rows[at] == where
+        out[hit] = vals[at[hit]]
+    return out
 
 
 def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int, lights=None) -> SetContribution:
@@ -323,56 +363,58 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int, light
     t0 = time.perf_counter()
     ls = scene.light_sets[set_index]
     tex = ctx.texels
-    n = tex.n
     ids = [i for i in (ls.lights if lights is None else lights) if scene.lights[i].kind != "dome"]
     baked = [i for i in ids if scene.lights[i].direct == "baked"]
     runtime = [i for i in ids if scene.lights[i].direct != "baked"]
     rng = np.random.default_rng(np.random.SeedSequence(settings.seed, spawn_key=(7, seed_key)))
 
-    from uberbake.bake.culling import direct_culled
+    from uberbake.bake.culling import direct_culled_rows
 
     nc = (settings.sh_order + 1) ** 2
-    E_b = np.zeros((n, 3))
-    sh_b = np.zeros((n, nc, 3))
-    E_r = np.zeros((n, 3))
+    # every array below lives on the rows the set reaches (its region), not the level
+    rows_b, E_b, sh_b = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, nc, 3))
+    rows_r, E_r = np.zeros(0, np.int64), np.zeros((0, 3))
     rays = 0
     pairs = 0
     for group, is_baked in ((baked, True), (runtime, False)):
         if not group:
             continue
-        dE, dsh, drays, dpairs, _ = direct_culled(scene.lights, group, ctx.tracer, tex.position, tex.normal,
-                                               ctx.receiver_mesh, n_samples=settings.light_samples, rng=rng,
-                                               shadow_tracers=ctx.shadow_tracers, sh_order=settings.sh_order,
-                                               geo_normals=tex.geo_normal)
+        r_, dE, dsh, drays, dpairs, _ = direct_culled_rows(
+            scene.lights, group, ctx.tracer, tex.position, tex.normal, ctx.receiver_mesh,
+            n_samples=settings.light_samples, rng=rng, shadow_tracers=ctx.shadow_tracers,
+            sh_order=settings.sh_order, geo_normals=tex.geo_normal)
         if is_baked:
-            E_b += dE
-            sh_b += dsh
+            rows_b, E_b, sh_b = r_, dE, dsh
         else:
-            E_r += dE
+            rows_r, E_r = r_, dE
         rays += drays
         pairs += dpairs
-    cand = np.flatnonzero(np.any(E_b + E_r > 0, axis=1))
-    src = E_b + E_r
+    rows_s = np.union1d(rows_b, rows_r).astype(np.int64)
+    src = _on(rows_b, E_b, rows_s) + _on(rows_r, E_r, rows_s)
+    cand = int(np.any(src > 0, axis=1).sum())
     # one regional series expansion gives both the "direct + two bounces" value
     # that decides where the set is stored and the full solution that is stored
     reg = ctx.regional()
-    E_tot, E_probe, L_out, done = reg.solve(tex.albedo, src, max_bounces=settings.max_bounces,
-                                            tolerance=settings.bounce_tolerance,
-                                            probe_bounces=min(2, settings.max_bounces))
-    lum = (E_probe - E_r) @ LUMA
+    D, E_tot, E_probe, L_out, done = reg.solve(tex.albedo, rows_s, src, max_bounces=settings.max_bounces,
+                                               tolerance=settings.bounce_tolerance,
+                                               probe_bounces=min(2, settings.max_bounces))
+    E_r_D = _on(rows_r, E_r, D)
+    lum = (E_probe - E_r_D) @ LUMA
     mask, thr, dropped = select_receivers(lum, ls.receiver_threshold, ls.max_dropped_energy)
-    E = np.maximum(E_tot - E_r, 0.0)
-    sh = reg.project_sh(L_out, sh_b)
+    E = np.maximum(E_tot - E_r_D, 0.0)
+    sh_rows, sh = reg.project_sh(D, L_out, rows_b, sh_b)
     res_bounces = done
-    keep = np.flatnonzero(mask)
-    sh_k = match_irradiance(sh[keep], tex.normal[keep].astype(np.float64), E[keep]) if keep.size else \
-        np.zeros((0, nc, 3))
+    keep = D[mask]
+    E_k = E[mask]
+    sh_k = match_irradiance(_on(sh_rows, sh, keep), tex.normal[keep].astype(np.float64), E_k) if keep.size \
+        else np.zeros((0, nc, 3))
+    nz = np.any(np.nan_to_num(L_out) != 0, axis=1)
     return SetContribution(
-        kind="lightSet", path=ls.path, name=ls.name, receivers=keep.astype(np.int64), E=E[keep],
+        kind="lightSet", path=ls.path, name=ls.name, receivers=keep.astype(np.int64), E=E_k,
         sh=sh_k.astype(np.float32), default_weight=np.asarray(ls.default_weight, np.float64),
-        threshold_used=thr, dropped_fraction=dropped, n_candidates=int(cand.size),
+        threshold_used=thr, dropped_fraction=dropped, n_candidates=cand,
         energy=float((E @ LUMA).sum()), rays=rays, seconds=time.perf_counter() - t0,
-        stats={"bounces": int(res_bounces)}, texel_L_out=_support(L_out))
+        stats={"bounces": int(res_bounces)}, texel_L_out=(D[nz].astype(np.int64), np.nan_to_num(L_out[nz])))
 
 
 def _support(L_out: np.ndarray) -> tuple:

@@ -155,6 +155,11 @@ class Transport:
         """
         L = np.zeros((self.n_texels + 1, 3), np.float32)
         L[:-1] = np.asarray(L_out, np.float64).reshape(-1, 3)
+        return self.apply_padded(L, channels)
+
+    def apply_padded(self, L: np.ndarray, channels=None) -> np.ndarray:
+        """`apply` with the radiance already as the operator's (n_texels + 1, 3) float32
+        column vector (last row zero), e.g. a scratch vector that is sparse in practice."""
         sel = slice(None) if channels is None else (slice(channels, channels + 1)
                                                     if isinstance(channels, (int, np.integer)) else channels)
         w = self.ray_w[:, sel, :]
