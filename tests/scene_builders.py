@@ -14,9 +14,11 @@ per instance with corners in the same order as ``MeshData.triangles``.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-from uberbake.scene import BakeScene, Material, MeshData, StageSettings
+from uberbake.scene import BakeScene, Door, Material, MeshData, StageSettings
 
 
 # -- transforms (row-vector, 4x4 float64) ------------------------------------------------
@@ -148,3 +150,109 @@ def scene_from_meshes(meshes, *, materials=(), lights=(), meters_per_unit: float
         lights=tuple(lights), light_sets=(), doors=(), probe_volumes=(), settings=StageSettings(),
         tri_vertices=tv, tri_mesh=cat(tmesh), tri_local=cat(tlocal), tri_instance=cat(tinst),
         tri_material=cat(tmat), bounds_min=bmin, bounds_max=bmax)
+
+
+# -- two rooms joined by a door (tests/test_doors.py, tests/test_probe_sets.py) ------------------
+DOOR_LO = np.array([2.0, 0.6, 0.4])
+DOOR_HI = np.array([2.1, 1.4, 1.6])
+
+
+def _quads(corners_list):
+    """Quads (4 corners each, counter-clockwise seen from the front) -> points, triangles."""
+    pts, tris = [], []
+    for c in corners_list:
+        b = len(pts)
+        pts += list(c)
+        tris += [[b, b + 1, b + 2], [b, b + 2, b + 3]]
+    return np.array(pts, np.float64), np.array(tris, np.int32)
+
+
+def door_room(x0, x1, skip_wall):
+    """Inward-facing box room x in [x0, x1], y, z in [0, 2], minus the wall at x = skip_wall."""
+    y0, y1, z0, z1 = 0.0, 2.0, 0.0, 2.0
+    q = [
+        [(x0, y0, z0), (x0, y1, z0), (x1, y1, z0), (x1, y0, z0)],       # floor, +z
+        [(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)],       # ceiling, -z
+        [(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)],       # y = 0, +y
+        [(x0, y1, z0), (x0, y1, z1), (x1, y1, z1), (x1, y1, z0)],       # y = 2, -y
+    ]
+    if skip_wall != x0:
+        q.append([(x0, y0, z0), (x0, y0, z1), (x0, y1, z1), (x0, y1, z0)])   # x = x0, +x
+    if skip_wall != x1:
+        q.append([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)])   # x = x1, -x
+    return _quads([c[::-1] for c in q])     # the corners above wind outward: reverse them
+
+
+def _wall_with_hole(x, facing):
+    """The plane x with the doorway cut out, facing +x or -x (4 quads)."""
+    (y0, z0), (y1, z1) = (0.0, 0.0), (2.0, 2.0)
+    a, b = DOOR_LO[1:], DOOR_HI[1:]
+    rects = [(y0, z0, y1, a[1]), (y0, b[1], y1, z1), (y0, a[1], a[0], b[1]), (b[0], a[1], y1, b[1])]
+    q = []
+    for ya, za, yb, zb in rects:
+        c = [(x, ya, za), (x, yb, za), (x, yb, zb), (x, ya, zb)]     # faces +x
+        q.append(c if facing > 0 else c[::-1])
+    return _quads(q)
+
+
+def _jambs():
+    x0, x1 = DOOR_LO[0], DOOR_HI[0]
+    (ya, za), (yb, zb) = DOOR_LO[1:], DOOR_HI[1:]
+    q = [
+        [(x0, ya, za), (x1, ya, za), (x1, yb, za), (x0, yb, za)],       # bottom, +z
+        [(x0, ya, zb), (x0, yb, zb), (x1, yb, zb), (x1, ya, zb)],       # top, -z
+        [(x0, ya, za), (x0, ya, zb), (x1, ya, zb), (x1, ya, za)],       # side y = ya, +y
+        [(x0, yb, za), (x1, yb, za), (x1, yb, zb), (x0, yb, zb)],       # side y = yb, -y
+    ]
+    return _quads(q)
+
+
+def _leaf_box():
+    lo, hi = DOOR_LO, DOOR_HI
+    q = []
+    for axis in range(3):
+        for side in (0, 1):
+            u, v = (axis + 1) % 3, (axis + 2) % 3
+            if side == 0:
+                u, v = v, u
+            c = lo.copy()
+            c[axis] = hi[axis] if side else lo[axis]
+            du = np.zeros(3); du[u] = hi[u] - lo[u]
+            dv = np.zeros(3); dv[v] = hi[v] - lo[v]
+            q.append([c, c + du, c + du + dv, c + dv])
+    return _quads(q)
+
+
+def two_door_rooms(*, open_door=False, pillar=False, emission=1.0, light_in_a=False, extra_meshes=(), extra_lights=()):
+    """Two closed box rooms joined by a plugged doorway (tests/test_doors.py's docstring has
+    the closed form). ``open_door``: the leaf casts no shadow.
+    ``extra_meshes`` / ``extra_lights`` are appended (after the leaf and the bulb)."""
+    grey = material("/Looks/Grey", diffuse=(0.5, 0.5, 0.5))
+    glow = material("/Looks/Glow", diffuse=(0.0, 0.0, 0.0), emissive=(emission, 0.8 * emission, 0.6 * emission))
+    black = material("/Looks/Black", diffuse=(0.0, 0.0, 0.0))
+    meshes = [
+        make_mesh("/A/Room", *door_room(0.0, 2.0, 2.0), material=0),
+        make_mesh("/A/Wall", *_wall_with_hole(2.0, -1), material=0),
+        make_mesh("/B/Room", *door_room(2.1, 4.1, 2.1), material=1),
+        make_mesh("/B/Wall", *_wall_with_hole(2.1, +1), material=1),
+        make_mesh("/Door/Jambs", *_jambs(), material=2),
+    ]
+    if pillar:
+        meshes.append(make_mesh("/A/Pillar", *box((0.9, 0.5, 0.0), (1.1, 1.5, 2.0)), material=0))
+    leaf_index = len(meshes)
+    meshes.append(make_mesh("/Door/Leaf", *_leaf_box(), material=2, receive="none",
+                            casts_shadows=not open_door))
+    lights = ()
+    if light_in_a:
+        from uberbake.scene import Light
+        m = np.eye(4)
+        m[3, :3] = (0.6, 1.0, 1.2)
+        lights = (Light(path="/A/Bulb", kind="sphere", world_from_light=m, radiance=np.array([40.0, 40.0, 40.0]),
+                        radius=0.05, direct="baked"),)
+    meshes += list(extra_meshes)
+    lights = tuple(lights) + tuple(extra_lights)
+    scene = scene_from_meshes(meshes, materials=[grey, glow, black], lights=lights)
+    door = Door(path="/Door", name="Door", leaf_meshes=(leaf_index,), opening_min=DOOR_LO.copy(),
+                opening_max=DOOR_HI.copy(), world_from_door=np.eye(4), opening_local_min=DOOR_LO.copy(),
+                opening_local_max=DOOR_HI.copy(), default_opening=0.0, receiver_threshold=1e-3)
+    return dataclasses.replace(scene, doors=(door,))

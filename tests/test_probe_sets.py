@@ -211,7 +211,7 @@ def test_sample_cli_weights_change_probe_points(dyn, tmp_path, capsys):
 # ---------------------------------------------------------------------------- doors
 @pytest.fixture(scope="module")
 def door_bakes():
-    from test_doors import two_rooms
+    from scene_builders import two_door_rooms as two_rooms
 
     from uberbake.bake.pipeline import bake_scene
     from uberbake.scene import ProbeVolume
