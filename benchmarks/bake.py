@@ -19,9 +19,9 @@ a fresh subprocess runs ``bake_stage`` and reports:
                     accumulation), on ``raytrace.ray_threads()`` threads, less the
                     benchmark's own spill writes (their time / threads: they hold one
                     lock, so at least that much wall time went to them); the compiled
-                    kernels are loaded first by an untimed draft bake of the Cornell
-                    box (a one-time cost per process, like the BVH build; its time is
-                    in the JSON as ``warmup_s``);
+                    kernels are loaded first by untimed draft bakes of three sample
+                    stages (a one-time cost per process, like the BVH build; its time
+                    is in the JSON as ``warmup_s``);
     raw time      = wall time of the replayed intersect/occluded calls of those kernels,
                     on the same ``ray_threads()`` threads;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
@@ -32,8 +32,9 @@ a fresh subprocess runs ``bake_stage`` and reports:
   ``other`` with the gaps between stages), so neither side pays for it;
 * time per bake stage from the ``progress(stage, done, total)`` callbacks (first call
   to last call of each stage; ``other`` = total minus the stages);
-* peak memory per texel: ``ru_maxrss`` of the subprocess at the end minus ``ru_maxrss``
-  just before the bake (after imports), over the texel count. ``--tracemalloc`` adds
+* peak memory per texel: the peak resident memory during the bake (``/proc/self/statm``
+  sampled every 5 ms) minus the resident memory just before it (after imports and the
+  warm-up), over the texel count. ``--tracemalloc`` adds
   a second subprocess per stage that reports tracemalloc's peak (numpy buffers are
   traced), without timings.
 
@@ -71,6 +72,40 @@ def _rss_bytes() -> int:
     return int(r) if sys.platform == "darwin" else int(r) * 1024
 
 
+class _PeakRSS:
+    """Peak resident memory while the block runs: /proc/self/statm sampled every 5 ms on a
+    thread (``ru_maxrss`` is a process-lifetime maximum, which the warm-up bakes already set).
+    Falls back to ``ru_maxrss`` where /proc is missing."""
+
+    def __init__(self):
+        import threading
+        self.peak = 0
+        self._stop = threading.Event()
+        self._page = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def now(self) -> int:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * self._page
+        except OSError:
+            return _rss_bytes()
+
+    def _run(self):
+        while not self._stop.wait(0.005):
+            self.peak = max(self.peak, self.now())
+
+    def __enter__(self):
+        self.peak = self.now()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self.now())
+
+
 # -- child: one bake ------------------------------------------------------------------------
 def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     import numpy as np  # noqa: F401  (imports before the memory baseline)
@@ -80,11 +115,15 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     from uberbake.usd_io import read, write  # noqa: F401
 
     # The compiled kernels load from numba's on-disk cache on their first call in a
-    # process (compiled on the first run on a machine): a one-time cost like Embree's BVH
-    # build, paid here by an untimed draft bake of the Cornell box before the measured one.
+    # process (and are compiled on the first run on a machine, seconds each): a one-time
+    # cost like Embree's BVH build, paid here by untimed draft bakes of the sample stages
+    # whose lights cover every kind (rect; dome, distant, sphere; disk, cylinder) before the
+    # measured bake.
     t_w = time.perf_counter()
-    pipeline.bake_stage(os.path.join(ROOT, "stages", "cornell_box.usda"),
-                        os.path.join(tempfile.mkdtemp(prefix="ubbench_warm_"), "warm.usda"), quality="draft")
+    warm = tempfile.mkdtemp(prefix="ubbench_warm_")
+    for i, name in enumerate(("cornell_box.usda", "two_rooms.usda", os.path.join("level", "level.usda"))):
+        pipeline.bake_stage(os.path.join(ROOT, "stages", name), os.path.join(warm, f"warm{i}.usda"),
+                            quality="draft")
     warmup_s = time.perf_counter() - t_w
 
     # Time between two progress events is charged to one stage: the later event's stage
@@ -232,12 +271,16 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     if use_tracemalloc:
         import tracemalloc
         tracemalloc.start()
-    base_rss = _rss_bytes()
+    import gc
+    gc.collect()
+    rss = _PeakRSS()
+    base_rss = rss.now()
     t0 = state["t"] = time.perf_counter()
-    rep = pipeline.bake_stage(stage_path, out, quality=quality, progress=progress)
+    with rss:
+        rep = pipeline.bake_stage(stage_path, out, quality=quality, progress=progress)
     charge("other", time.perf_counter())
     total = time.perf_counter() - t0
-    peak_rss = _rss_bytes()
+    peak_rss = rss.peak
     res = dict(stage=stage_path, texels=int(rep.n_texels), report_rays=int(rep.rays_traced), total_s=total,
                rays=rays, raw_s=raw, transport_bytes=int(rep.stats.get("transport_bytes", 0)),
                base_rss=base_rss, peak_rss=peak_rss,
