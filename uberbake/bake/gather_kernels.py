@@ -150,10 +150,11 @@ def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
 
     tri : (m,) int64 triangle index, -1 = no surface (miss, back face); u, v (m,) float32
         barycentrics of corners 1 and 2.
-    ftab : (T + 1, 8) float32 per triangle [corner 0 px - 0.5 (2), edge 1 (2), edge 2 (2),
-        page size - 0.5 (2)]; itab (T + 1, 4) int64 per triangle [flat offset of its padded
-        page, padded row stride, page height, mapped (0/1)] (two cache lines per hit, not
-        five); flat (P,) int32 padded pages of texel indices (-1 empty or invalid).
+    ftab : (T + 1, >= 8) float32 per triangle [corner 0 px - 0.5 (2), edge 1 (2), edge 2 (2),
+        page size - 0.5 (2)]; itab (T + 1, 8) int64 per triangle, columns 4..7 [flat offset of
+        its padded page, padded row stride, page height, mapped (0/1)] (``TexelLookup`` passes
+        two views of one 64-byte row per triangle: one cache line per hit); flat (P,) int32
+        padded pages of texel indices (-1 empty or invalid).
     radius : pixels searched for the nearest texel when no tap is left (0 = none).
     fill : column written for taps without weight.
     Outputs: cols (m, 4) int, w (m, 4) float32 (summing to 1 over the taps, 0 where none),
@@ -167,7 +168,7 @@ def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
         t = tri[r]
         if t < 0:
             t = T
-        if itab[t, 3] == 0:
+        if itab[t, 7] == 0:
             for c in range(4):
                 cols[r, c] = fill
                 w[r, c] = np.float32(0.0)
@@ -180,8 +181,8 @@ def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
         y0 = math.floor(gy)
         fx = gx - np.float32(x0)
         fy = gy - np.float32(y0)
-        base = itab[t, 0]
-        st = itab[t, 1]
+        base = itab[t, 4]
+        st = itab[t, 5]
         idx = base + (int(y0) + 1) * st + (int(x0) + 1)
         c0, c1, c2, c3 = flat[idx], flat[idx + 1], flat[idx + st], flat[idx + st + 1]
         gx1 = one - fx
@@ -210,7 +211,7 @@ def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
         bx = int(math.floor(gx + half))
         by = int(math.floor(gy + half))
         wid = st - 2
-        hgt = itab[t, 2]
+        hgt = itab[t, 6]
         best = np.inf
         bc = -1
         for dy in range(-radius, radius + 1):

@@ -287,7 +287,15 @@ class TexelLookup:
         self._ftab = ftab
         self._mapped = np.append(mapped, False)
         itab[:, 3] = self._mapped
-        self._itab = itab                 # one 32-byte row per triangle: offset, stride, height, mapped
+        # one 64-byte row per triangle, aligned to a cache line: 8 float32 (the pixel maths) then
+        # offset, stride, height, mapped as int64, so a hit reads one line of the table
+        raw = np.zeros((T + 2) * 8, np.int64)
+        start = (-raw.ctypes.data % 64) // 8
+        rows = raw[start:start + (T + 1) * 8].reshape(T + 1, 8)
+        rows.view(np.float32)[:, :8] = ftab
+        rows[:, 4:8] = itab
+        self._rows = rows
+        self._itab = itab
         self._off, self._stride, self._height = itab[:, 0], itab[:, 1], itab[:, 2]
         self.n_triangles = T
         self.search_radius = int(search_radius)
@@ -322,7 +330,7 @@ class TexelLookup:
         """``footprint`` written into caller arrays; taps without weight get column ``fill``
         (one compiled pass: ``gather_kernels.footprints``)."""
         footprints(np.ascontiguousarray(tri, np.int64), np.ascontiguousarray(u, np.float32),
-                   np.ascontiguousarray(v, np.float32), self._ftab, self._itab, self._flat,
+                   np.ascontiguousarray(v, np.float32), self._rows.view(np.float32), self._rows, self._flat,
                    self.search_radius, int(fill), cols, w, status)
 
 

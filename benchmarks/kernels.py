@@ -1,0 +1,115 @@
+"""Ray-kernel A/B: the bake's two ray kernels against raw Embree on the same rays, per ray.
+
+    python benchmarks/kernels.py STAGE [STAGE ...] [--quality draft] [--threads 1] [--repeat 5]
+
+For each stage a draft bake runs once with every ``transport.build_transport`` and
+``direct.direct_light`` call captured (arguments and random state); then each captured
+call is replayed ``--repeat`` times (best kept) with its Embree queries recorded, and
+those queries are replayed alone, timed the same way, as the raw figure. Times are
+process CPU seconds (``time.process_time``: less sensitive to other jobs on a shared box
+than wall time; with ``--threads`` > 1 they add up the threads). Prints ns per ray for the
+kernel and for raw Embree, and their ratio (raw / kernel; issue #3's target is 0.8).
+The first replay of each kernel loads (or compiles) it and is not timed.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+
+def _capture(stage, quality):
+    from uberbake.bake import direct, pipeline, transport
+
+    calls = {"gather": [], "shadow": []}
+    real = {"gather": transport.build_transport, "shadow": direct.direct_light}
+    depth = [0]
+
+    def wrap(key):
+        def fn(*a, **k):
+            if depth[0] == 0:
+                calls[key].append((a, {**k, "rng": copy.deepcopy(k["rng"])}))
+            depth[0] += 1
+            try:
+                return real[key](*a, **k)
+            finally:
+                depth[0] -= 1
+        return fn
+
+    transport.build_transport, direct.direct_light = wrap("gather"), wrap("shadow")
+    try:
+        pipeline.bake_stage(stage, os.path.join(tempfile.mkdtemp(prefix="ubkern_"), "b.usda"), quality=quality)
+    finally:
+        transport.build_transport, direct.direct_light = real["gather"], real["shadow"]
+    return calls, real
+
+
+def _measure(calls, fn, threads, repeat):
+    import uberbake.raytrace as rt
+
+    Base = rt.RayTracer
+    log = []
+
+    def record(name):
+        orig = getattr(Base, name)
+
+        def q(self, o, d, tfar=None):
+            log.append((self, orig, np.array(o, np.float32), np.array(d, np.float32),
+                        None if tfar is None else np.array(np.broadcast_to(np.asarray(tfar, np.float32), (len(o),)))))
+            return orig(self, o, d, tfar)
+        return orig, q
+
+    def run():
+        t = time.process_time()
+        for a, k in calls:
+            fn(*a, **{**k, "rng": copy.deepcopy(k["rng"]), "threads": threads})
+        return time.process_time() - t
+
+    run()                                            # loads / compiles the kernels
+    saved = [record("intersect"), record("occluded")]
+    Base.intersect, Base.occluded = saved[0][1], saved[1][1]
+    try:
+        run()
+    finally:
+        Base.intersect, Base.occluded = saved[0][0], saved[1][0]
+    n = sum(len(x[2]) for x in log)
+    bake = min(run() for _ in range(repeat))
+    raw = []
+    for _ in range(repeat):
+        t = time.process_time()
+        for _ in rt.ordered_map(lambda j: j[1](j[0], j[2], j[3], j[4]), log, threads):
+            pass
+        raw.append(time.process_time() - t)
+    return n, bake, min(raw)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("stages", nargs="+")
+    ap.add_argument("--quality", default="draft")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=5)
+    a = ap.parse_args(argv)
+    print(f"| stage | kernel | rays | kernel ns/ray | raw Embree ns/ray | ratio |\n|---|---|---|---|---|---|")
+    for stage in a.stages:
+        calls, real = _capture(stage, a.quality)
+        for key in ("gather", "shadow"):
+            if not calls[key]:
+                continue
+            n, bake, raw = _measure(calls[key], real[key], a.threads, a.repeat)
+            print(f"| {os.path.basename(stage)} | {key} | {n:,} | {bake / n * 1e9:.0f} | {raw / n * 1e9:.0f} | "
+                  f"**{raw / bake:.2f}** |", flush=True)
+    print(f"\n{a.quality}, {a.threads} thread(s), best of {a.repeat}, process CPU time; {os.cpu_count()} CPUs")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
