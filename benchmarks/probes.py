@@ -12,7 +12,9 @@ visibility, t_light = direct + gather + coupling). The dense case re-runs `bake_
 on the generated level's bake context with its global volume's minSpacing lowered
 (``--dense-min``, default 0.25) to reach hundreds of thousands of GLG probes.
 Queries: ``sample_probes`` (numpy) and probes.glsl through moderngl (llvmpipe without a
-GPU) on random points in the GLG bounds; GLSL walks start at a neighbour of the answer
+GPU) on random points in the GLG bounds. Numpy: a first call on a tenth of the points
+builds the locators (timed apart: ``first call s``), then every point is located from
+scratch (k-d tree start, no cached tet). GLSL walks start at a neighbour of the answer
 (a per-object cached tet). Bytes: the crate payload `author_probes` writes, per probe.
 """
 from __future__ import annotations
@@ -46,14 +48,21 @@ def _bytes_per_probe(pb, folder):
 def _numpy_queries(pb, lo, hi, n, rng):
     from uberbake.probes.query import sample_probes
 
-    p = rng.uniform(lo, hi, (n, 3))
-    nrm = rng.normal(size=(n, 3))
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    t = time.perf_counter()
-    E, _ = sample_probes(pb, p, nrm, on_surface=False)
-    dt = time.perf_counter() - t
-    assert np.all(np.isfinite(E))
-    return n / dt
+    def batch(m):
+        p = rng.uniform(lo, hi, (m, 3))
+        nrm = rng.normal(size=(m, 3))
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        for g, _ in pb.global_:
+            g.locator.last = None            # no cached walk starts: each point from scratch
+        t = time.perf_counter()
+        E, _ = sample_probes(pb, p, nrm, on_surface=False)
+        dt = time.perf_counter() - t
+        assert np.all(np.isfinite(E))
+        return dt
+
+    # the first call builds the locators (inverse matrices, centroid k-d trees): timed apart
+    cold = batch(max(1, n // 10))
+    return n / batch(n), cold
 
 
 def _glsl_queries(ctx, grid, sh, lo, hi, n, rng):
@@ -95,7 +104,7 @@ def _row(name, pb, t_build, t_light, folder, ctx, n_query, rng):
                lit_per_s=n / max(t_light, 1e-9), bytes=size, bytes_per_probe=bpp)
     if pb.global_info:
         gi = pb.global_info[0]
-        row["np_qps"] = _numpy_queries(pb, gi.bounds_min, gi.bounds_max, n_query, rng)
+        row["np_qps"], row["np_first_s"] = _numpy_queries(pb, gi.bounds_min, gi.bounds_max, n_query, rng)
         if ctx is not None:
             g, sh = pb.global_[0]
             row["glsl_qps"], row["glsl_steps"] = _glsl_queries(ctx, g, sh, gi.bounds_min, gi.bounds_max,
@@ -160,11 +169,11 @@ def main(argv=None):
     print(f"# draft preset ({settings.gather_samples} gather rays/probe), {os.cpu_count()} CPUs, "
           f"{args.queries:,} queries")
     print("| level | LLG probes | GLG probes | tets | build s | light s | probes/s (build+light) | "
-          "probes/s (light) | numpy queries/s | GLSL queries/s | bytes | bytes/probe |")
+          "probes/s (light) | numpy queries/s (first call s) | GLSL queries/s | bytes | bytes/probe |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         gl = f"{r['glsl_qps']:,.0f} ({r['glsl_steps']:.1f} steps)" if "glsl_qps" in r else "-"
-        npq = f"{r['np_qps']:,.0f}" if "np_qps" in r else "-"
+        npq = f"{r['np_qps']:,.0f} ({r['np_first_s']:.1f})" if "np_qps" in r else "-"
         print(f"| {r['level']} | {r['llg']:,} | {r['glg']:,} | {r['tets']:,} | {r['build_s']:.1f} | "
               f"{r['light_s']:.1f} | {r['per_s']:,.0f} | {r['lit_per_s']:,.0f} | {npq} | {gl} | "
               f"{r['bytes']:,} | {r['bytes_per_probe']:.0f} |")
