@@ -10,6 +10,7 @@ vectorised per batch of meshes: there is no Python loop per face, corner or tria
 """
 from __future__ import annotations
 
+import gc
 import hashlib
 import math
 import os
@@ -1523,9 +1524,18 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
     stage_path = _layer_path(root_layer)
     time, time_value = _resolve_time(stage, time_code)
     rd = _Reader(stage, time, strict, progress)
+    # The read allocates tens of Python objects per mesh (jobs, views, records) and makes no
+    # reference cycles of its own: the cyclic collector, triggered by those allocations,
+    # would traverse every object of the process again and again (about a third of the read
+    # on the reader benchmark). It is paused for the read and resumes after it (reference
+    # counting still frees everything meanwhile).
+    gc_was_on = gc.isenabled()
+    gc.disable()
     try:
         return _read(stage, rd, stage_path, time_value)
     finally:
+        if gc_was_on:
+            gc.enable()
         rd.mesh_hash.close()            # the hash worker thread ends with the read, raised or not
 
 
