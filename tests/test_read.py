@@ -785,3 +785,14 @@ def test_non_finite_authored_normals_fall_back_to_the_triangle_normal(new_stage)
     n = read_stage(s).meshes[0].normals
     assert np.isfinite(n).all()
     np.testing.assert_array_equal(n.reshape(-1, 3), np.tile([0, 0, 1], (6, 1)))
+
+
+def test_read_stage_leaves_no_stage_open():
+    # read_stage pauses the cyclic GC while it reads: nothing it leaves behind may hold the stage
+    # it opened (a reference cycle would keep the layers in memory until the next collection)
+    from conftest import STAGES
+
+    path = str(STAGES / "level" / "level.usda")
+    scene = read_stage(path)
+    assert scene.n_triangles > 0
+    assert Sdf.Layer.Find(path) is None
