@@ -47,6 +47,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from uberbake.bake.culling import in_box
+
 __all__ = ["ProbeOperator", "ProbeSetContext", "ProbeSetValues", "light_set_probes", "door_probes",
            "select_probe_receivers", "combine_probes", "family_base_values", "LLG_CHANNELS", "GLG_CHANNELS"]
 
@@ -401,6 +403,17 @@ def _door_direct(ds, door_base, points, faces, lo, hi, k, rng):
     return out, rays
 
 
+def _opening_reach(ds, lo, hi):
+    """`culling.reach_box` of a door's opening box (lo, hi): rays from its centre and from its
+    corners pulled a quarter of the way in, traced with the leaf open."""
+    from uberbake.bake.culling import reach_box
+
+    c = 0.5 * (np.asarray(lo, np.float64) + np.asarray(hi, np.float64))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    pts = np.vstack([c, c + 0.75 * (corners - c)])
+    return reach_box(ds.open, pts, c, 0.5 * float(np.linalg.norm(np.asarray(hi) - np.asarray(lo))))[:2]
+
+
 def door_probes(scene, ctx: ProbeSetContext, door_index: int, door_base, *, texel_L_out,
                 rng: np.random.Generator, n_direct: int | None = None) -> ProbeSetValues:
     """A door's probe contribution (module docstring).
@@ -421,10 +434,13 @@ def door_probes(scene, ctx: ProbeSetContext, door_index: int, door_base, *, texe
         pos = np.asarray(pb.positions, np.float64)
         lo, hi = door_sampling_box(scene, door)
         faces = _box_faces(lo, hi)
-        om = _box_solid_angles(pos, faces, lo, hi).sum(1)
-        recv = np.flatnonzero(om >= np.pi * 0.1 * float(door.receiver_threshold))
+        # a probe can only receive light through the opening if it sees the opening: only the
+        # probes inside the opening's reach box (rays from the doorway, leaf open) are tested
+        ds = _Scene(scene, door, door_base, None)
+        cand = np.flatnonzero(in_box(pos, _opening_reach(ds, lo, hi)))
+        om = _box_solid_angles(pos[cand], faces, lo, hi).sum(1)
+        recv = cand[om >= np.pi * 0.1 * float(door.receiver_threshold)]
         if recv.size:
-            ds = _Scene(scene, door, door_base, None)
             k = int(n_direct or ctx.settings.gather_samples)
             seed_direct, seed_lights = (int(v) for v in rng.integers(0, 2**62, 2))
             add, r = _door_direct(ds, door_base, pos[recv], faces, lo, hi, k, np.random.default_rng(seed_direct))
