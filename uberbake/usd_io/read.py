@@ -236,24 +236,6 @@ def _handedness_groups(base: dict, placements) -> list[dict]:
     return groups
 
 
-_BATCH_POOL = None
-
-
-def _batch_pool():
-    """The reader's one worker thread for batch kernels (None on a one-core machine)."""
-    global _BATCH_POOL
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
-    if cores < 2:
-        return None
-    if _BATCH_POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-        _BATCH_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="uberbake-read")
-    return _BATCH_POOL
-
-
 class _MeshJob:
     """One mesh to read: the prim, where its material binding is looked up, its placements
     [(world_from_object (4,4), instance path)], and what ``_Reader.gather_mesh`` read."""
@@ -1197,61 +1179,34 @@ class _Reader:
         worlds: list = [None] * len(jobs)
         pending: list[int] = []
         pending_fv = 0
-        # A batch's triangle work (compiled kernels, which let go of the GIL) runs on a worker
-        # thread while this thread makes the next batch's USD calls. One batch at most is in
-        # flight and each is waited for before the next starts or anything is raised, so
-        # batches finish, feed the hash and raise in mesh order, as when run inline.
-        pool = _batch_pool()
-        inflight = None
 
-        def settle():
-            nonlocal inflight
-            if inflight is not None:
-                idxs, fut = inflight
-                inflight = None
-                g, w = fut.result()
-                for i, gi in zip(idxs, g):
+        def flush():
+            nonlocal pending, pending_fv
+            if pending:
+                g, w = self.mesh_batch([jobs[i] for i in pending])
+                for i, gi in zip(pending, g):
                     groups[i] = gi
                     worlds[i] = w
-
-        def flush(inline=False):
-            nonlocal pending, pending_fv, inflight
-            if pending:
-                batch = [jobs[i] for i in pending]
-                settle()
-                if pool is None or inline:
-                    g, w = self.mesh_batch(batch)
-                    for i, gi in zip(pending, g):
-                        groups[i] = gi
-                        worlds[i] = w
-                else:
-                    inflight = (pending, pool.submit(self.mesh_batch, batch))
             pending, pending_fv = [], 0
 
-        try:
-            for i, job in enumerate(jobs):
-                report("meshes", i, len(jobs))
-                job.bound = bound[i]
-                try:
-                    self.gather_mesh(job)
-                except Exception:
-                    settle()
-                    self.check_batch([jobs[p] for p in pending] + ([job] if job.gathered else []))
-                    raise
-                if job.mesh_light:
-                    flush()
-                    pending, pending_fv = [i], 0
-                    flush(inline=True)          # adds materials: never beside a gather
-                    continue
-                pending.append(i)
-                pending_fv += len(job.idx)
-                if pending_fv >= BATCH_FACE_VERTICES:
-                    flush()
-            flush()
-            settle()
-        finally:
-            if inflight is not None:            # raising: let the worker finish before unwinding
-                inflight[1].exception()
+        for i, job in enumerate(jobs):
+            report("meshes", i, len(jobs))
+            job.bound = bound[i]
+            try:
+                self.gather_mesh(job)
+            except Exception:
+                self.check_batch([jobs[p] for p in pending] + ([job] if job.gathered else []))
+                raise
+            if job.mesh_light:
+                flush()
+                pending, pending_fv = [i], 0
+                flush()
+                continue
+            pending.append(i)
+            pending_fv += len(job.idx)
+            if pending_fv >= BATCH_FACE_VERTICES:
+                flush()
+        flush()
         report("meshes", len(jobs), len(jobs))
         return groups, worlds
 
