@@ -10,7 +10,8 @@ a fresh subprocess runs ``bake_stage`` and reports:
   if anything flattering to Embree). Calls inside the ray kernels are recorded to a spill
   file and replayed after the kernel returns, on the same number of threads as the
   kernels (``raytrace.ordered_map``; an inline replay would overlap their work); calls
-  outside them are replayed at once, on one thread, and subtracted from their stage.
+  outside them are only counted (they are not in the ratio; replaying them doubled the
+  run of a level with doors).
   Definitions:
 
     bake ray time = wall time of the ray kernels ``transport.build_transport`` (gather
@@ -147,8 +148,8 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     # exact values Embree gets, appended to a spill file: page cache, not RSS) and replayed
     # once the kernel has returned, timed, outside the kernel's wall time. The kernels trace
     # on several threads, so a replay inside them would overlap the bake's own work and
-    # could not be subtracted. Writing the spill file is charged to the bake. Queries outside
-    # the kernels (placement rays, probes, ...) are replayed at once and subtracted.
+    # could not be subtracted. Queries outside the kernels (placement rays, probes, doors...)
+    # are counted only.
     spill = tempfile.TemporaryFile(prefix="ubbench_rays_")
     spill_lock = threading.Lock()
     records: list = []                     # (tracer, query, n, has_tfar)
@@ -156,7 +157,8 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     Base = rt.RayTracer
 
     class ReplayTracer(Base):
-        """A RayTracer whose every query is replayed once more, timed, as the raw baseline."""
+        """A RayTracer whose queries inside the ray kernels are replayed once more, timed, as the
+        raw baseline (queries outside them are counted)."""
 
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
@@ -184,12 +186,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
                     records.append((self, name, n, tfar is not None, kern["name"]))
                     kern["spill"] += time.perf_counter() - ts
                 return out
-            t = time.perf_counter()
-            fn(self, o, d, tfar)
-            dt = time.perf_counter() - t
-            self._count(-n)
-            state["rays"] += n
-            state["raw"] += dt
+            state["rays"] += n          # counted, not replayed: outside the ratio
             return out
 
         def intersect(self, o, d, tfar=None):
