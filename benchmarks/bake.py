@@ -156,18 +156,30 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
 
     Base = rt.RayTracer
 
+    twin_rss = [0]
+
     class ReplayTracer(Base):
         """A RayTracer whose queries inside the ray kernels are replayed once more, timed, as the
-        raw baseline (queries outside them are counted)."""
+        raw baseline (queries outside them are counted). The raw baseline is embreex's own
+        ``EmbreeScene.run`` (issue #3's "raw embreex"): when the bake's tracer uses the compiled
+        Embree path, an embreex twin of the same scene is built here for the replay, and the
+        queries are also replayed through the compiled path alone ("raw Embree")."""
 
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
-            if self.n_triangles:          # Embree builds its BVH lazily: build it here
+            self.twin = self
+            if self.backend != "embreex":
+                r0 = rss.now()
+                self.twin = Base(*a, **{**k, "backend": "embreex"})
+                self.twin._commit()
+                twin_rss[0] += max(rss.now() - r0, 0)       # the twin's BVH is not the bake's memory
+            if self.n_triangles:          # embreex builds its BVH lazily: build it here
                 o = np.zeros((1, 3), np.float32)
                 d = np.array([[0.0, 0.0, 1.0]], np.float32)
-                Base.intersect(self, o, d)
-                Base.occluded(self, o, d)
-                self.rays_traced = 0
+                for t_ in {id(self): self, id(self.twin): self.twin}.values():
+                    Base.intersect(t_, o, d)
+                    Base.occluded(t_, o, d)
+                    t_.rays_traced = 0
 
         def _query(self, name, o, d, tfar):
             fn = getattr(Base, name)
@@ -209,16 +221,22 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
             far = np.fromfile(spill, np.float32, n) if has_tfar else None
             jobs.append((tr, getattr(Base, name), o, d, far, key))
         if jobs:
-            t = time.perf_counter()
-            for _ in rt.ordered_map(lambda j: j[1](j[0], j[2], j[3], j[4]), jobs):
-                pass
-            dt = time.perf_counter() - t
+            def replay(twin):
+                t = time.perf_counter()
+                for _ in rt.ordered_map(lambda j: j[1](j[0].twin if twin else j[0], j[2], j[3], j[4]), jobs):
+                    pass
+                return time.perf_counter() - t
+            dt = replay(True)                              # raw embreex
+            dd = replay(False) if jobs[0][0].twin is not jobs[0][0] else dt   # raw compiled Embree
             for tr, _, o, _, _, key in jobs:
-                tr._count(-len(o))
+                tr._count(-2 * len(o) if tr.twin is not tr else -len(o))
+                if tr.twin is not tr:
+                    tr.twin._count(-len(o))
                 state["rays"] += len(o)
                 kern["rays"][key] = kern["rays"].get(key, 0) + len(o)
-            state["raw"] += dt
+            state["raw"] += dt + (dd if jobs[0][0].twin is not jobs[0][0] else 0.0)
             kern["raw"][jobs[0][5]] = kern["raw"].get(jobs[0][5], 0.0) + dt
+            kern["raw_direct"][jobs[0][5]] = kern["raw_direct"].get(jobs[0][5], 0.0) + dd
         records.clear()
         spill.seek(0)
         spill.truncate()
@@ -227,7 +245,8 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
 
     # The ray kernels, timed wherever they run (transport, direct, light sets, probes):
     # the pipeline imports them at call time, so patching the module attributes is enough.
-    kern = {"depth": 0, "name": None, "rays": {}, "raw": {}, "wall": {}, "spill": 0.0, "spilled": {}}
+    kern = {"depth": 0, "name": None, "rays": {}, "raw": {}, "raw_direct": {}, "wall": {}, "spill": 0.0,
+            "spilled": {}}
 
     def timed(mod, fname, key):
         fn = getattr(mod, fname)
@@ -288,7 +307,10 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
         res["tracemalloc_peak"] = int(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
     res["kernel"] = {k: dict(rays=kern["rays"].get(k, 0), raw_s=kern["raw"].get(k, 0.0),
+                             raw_direct_s=kern["raw_direct"].get(k, 0.0),
                              bake_s=kern["wall"][k], spill_s=kern["spilled"].get(k, 0.0)) for k in kern["wall"]}
+    res["backend"] = rt.RayTracer(np.zeros((1, 3, 3))).backend
+    res["twin_rss"] = twin_rss[0]
     res["threads"] = rt.ray_threads()
     res["warmup_s"] = warmup_s
     res["stage_s"] = {k: v - raw.get(k, 0.0) for k, v in wall.items() if k != "other"}
@@ -309,27 +331,31 @@ def _child(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
 # -- table ---------------------------------------------------------------------------------------
 def _summary(r: dict) -> dict:
     kn = r["kernel"]
-    z = dict(rays=0, raw_s=0.0, bake_s=0.0)
+    z = dict(rays=0, raw_s=0.0, raw_direct_s=0.0, bake_s=0.0)
     g, sh = kn.get("gather", z), kn.get("shadow", z)
     rays_bake = g["rays"] + sh["rays"]
     t_bake = g["bake_s"] + sh["bake_s"]
     t_raw = g["raw_s"] + sh["raw_s"]
+    t_dir = g.get("raw_direct_s", g["raw_s"]) + sh.get("raw_direct_s", sh["raw_s"])
     out = dict(rays=rays_bake, gather=g["rays"], shadow=sh["rays"],
                other_rays=sum(r["rays"].values()) - rays_bake,
                bake_mrays=rays_bake / t_bake / 1e6 if t_bake > 0 else 0.0,
                raw_mrays=rays_bake / t_raw / 1e6 if t_raw > 0 else 0.0,
                ratio=t_raw / t_bake if t_bake > 0 else 0.0,
                ratio_gather=g["raw_s"] / g["bake_s"] if g["bake_s"] > 0 else 0.0,
-               ratio_shadow=sh["raw_s"] / sh["bake_s"] if sh["bake_s"] > 0 else 0.0)
-    out["mem_per_texel"] = (r["peak_rss"] - r["base_rss"]) / max(r["texels"], 1)
+               ratio_shadow=sh["raw_s"] / sh["bake_s"] if sh["bake_s"] > 0 else 0.0,
+               direct_mrays=rays_bake / t_dir / 1e6 if t_dir > 0 else 0.0,
+               ratio_direct=t_dir / t_bake if t_bake > 0 else 0.0)
+    out["mem_per_texel"] = (r["peak_rss"] - r.get("twin_rss", 0) - r["base_rss"]) / max(r["texels"], 1)
     out["op_per_texel"] = r["transport_bytes"] / max(r["texels"], 1)
     return out
 
 
 def table(results: list) -> str:
-    lines = ["| stage | texels | rays gather + shadow (+ not in kernels) | bake Mray/s | raw Mray/s | ratio (gather / shadow) "
+    lines = ["| stage | texels | rays gather + shadow (+ not in kernels) | bake Mray/s | raw embreex Mray/s "
+             "| ratio (gather / shadow) | raw Embree Mray/s | ratio to Embree "
              "| " + " | ".join(STAGE_ORDER) + " | other | total (s) | peak RSS B/texel (operator) |",
-             "|" + "---|" * (10 + len(STAGE_ORDER))]
+             "|" + "---|" * (12 + len(STAGE_ORDER))]
     for r in results:
         s = _summary(r)
         st = " | ".join(f"{r['stage_s'][k]:.3f}" if k in r["stage_s"] else "-" for k in STAGE_ORDER)
@@ -342,6 +368,7 @@ def table(results: list) -> str:
                      f"{probe} "
                      f"| {s['bake_mrays']:.2f} | {s['raw_mrays']:.2f} "
                      f"| **{s['ratio']:.2f}** ({s['ratio_gather']:.2f} / {s['ratio_shadow']:.2f}) "
+                     f"| {s['direct_mrays']:.2f} | {s['ratio_direct']:.2f} "
                      f"| {st} | {r['other_s']:.3f} | {r['total_s']:.2f} | {mem} |")
     return "\n".join(lines)
 

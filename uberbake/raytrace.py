@@ -10,7 +10,12 @@ coordinates (float32 spacing) and with the scene diagonal, so that a shoebox
 in millimetres and a level of several kilometres both self-intersect neither
 nor leak through thin walls.
 
-Threads: embreex releases the GIL while it traces, and numpy releases it in its
+Backends: queries go through ``uberbake.embree`` (numba loops that call the Embree library
+embreex links, one ``rtcIntersect1`` / ``rtcOccluded1`` per ray, answers written straight
+into the output arrays) where it is available, else through ``embreex.EmbreeScene.run``;
+the scene and the hits are the same (docs/bake-benchmark.md, "The Embree call").
+
+Threads: both backends release the GIL while they trace, and numpy releases it in its
 loops, so the ray kernels (``transport.build_transport``, ``direct.direct_light``)
 run their chunks on ``ray_threads()`` threads with :func:`ordered_map`. A tracer
 may be queried from several threads at once: its BVH is committed once under a
@@ -30,6 +35,7 @@ CHUNK = 1 << 20
 # 64 float32 ulps of the largest coordinate, and a floor relative to the scene size.
 _ULP_FACTOR = 64.0 * 2.0**-23
 _DIAG_FACTOR = 1e-6
+_FAR1 = np.full(1, np.finfo(np.float32).max / 4, np.float32)     # tfar when none is given
 
 
 def ray_threads() -> int:
@@ -100,6 +106,8 @@ class Hits:
     u, v : (n,) float32 barycentrics of corners 1 and 2 (p = (1-u-v) p0 + u p1 + v p2).
     t : (n,) float32 hit distance (inf on a miss).
     ng : (n, 3) float32 unnormalised geometric normal (p1-p0) x (p2-p0) of the hit triangle.
+    On a miss u, v and ng are unspecified (0 with the ``embree`` backend, whatever embreex
+    left there with ``embreex``); read them only where ``tri >= 0``.
     """
 
     tri: np.ndarray
@@ -122,13 +130,14 @@ class RayTracer:
     include : (T,) bool or None; only these triangles block rays (shadow links,
         non-shadow-casting meshes). Hit indices are still global.
     diagonal : scene diagonal used for the offset floor (defaults to the triangles' own).
+    backend : ``"embree"`` (compiled loops calling the Embree library embreex ships,
+        ``uberbake.embree``; the default where it is available), ``"embreex"``
+        (``EmbreeScene.run``; the default otherwise, or with ``UBERBAKE_EMBREE=embreex``).
+        Both build the same scene and return the same hits.
     """
 
     def __init__(self, tri_vertices: np.ndarray, include: np.ndarray | None = None,
-                 diagonal: float | None = None):
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-
+                 diagonal: float | None = None, backend: str | None = None):
         tri_vertices = np.asarray(tri_vertices, dtype=np.float64)
         if include is None:
             self._global = np.arange(tri_vertices.shape[0], dtype=np.int64)
@@ -143,15 +152,33 @@ class RayTracer:
                 diagonal = 1.0
         self.diagonal = max(float(diagonal), 1e-30)
         self.n_triangles = int(tris.shape[0])
-        self._scene = rtcore_scene.EmbreeScene()
-        if self.n_triangles:
-            TriangleMesh(self._scene, tris)
-        self.rays_traced = 0
+        if backend is None:
+            from uberbake import embree
+
+            backend = "embree" if embree.available() else "embreex"
+        if backend not in ("embree", "embreex"):
+            raise ValueError(f"backend must be 'embree' or 'embreex', got {backend!r}")
+        self.backend = backend
         self._lock = threading.Lock()
-        self._committed = False
+        self.rays_traced = 0
+        if backend == "embree":
+            from uberbake import embree
+
+            if not embree.available():
+                raise RuntimeError("the compiled Embree path is not available (uberbake.embree.available())")
+            self._scene = embree.Scene(tris)           # committed (BVH built) here
+            self._committed = True
+        else:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+
+            self._scene = rtcore_scene.EmbreeScene()
+            if self.n_triangles:
+                TriangleMesh(self._scene, tris)
+            self._committed = False
 
     def _commit(self) -> None:
-        """Build the BVH (Embree does it on the first query) once, before any concurrent query."""
+        """Build the BVH (embreex does it on the first query) once, before any concurrent query."""
         with self._lock:
             if not self._committed:
                 o = np.zeros((1, 3), np.float32)
@@ -191,6 +218,13 @@ class RayTracer:
         ng = np.zeros((n, 3), np.float32)
         if n == 0 or self.n_triangles == 0:
             return Hits(tri, u, v, t, ng)
+        if self.backend == "embree":
+            from uberbake.embree import intersect_rays
+
+            o, d, far, step = self._prepare_all(origins, dirs, tfar, n)
+            intersect_rays(self._scene.handle, o, d, far, step, self._global, tri, u, v, t, ng)
+            self._count(n)
+            return Hits(tri, u, v, t, ng)
         if not self._committed:
             self._commit()
         for s in range(0, n, CHUNK):
@@ -216,6 +250,13 @@ class RayTracer:
         out = np.zeros(n, bool)
         if n == 0 or self.n_triangles == 0:
             return out
+        if self.backend == "embree":
+            from uberbake.embree import occluded_rays
+
+            o, d, far, step = self._prepare_all(origins, dirs, tfar, n)
+            occluded_rays(self._scene.handle, o, d, far, step, out)
+            self._count(n)
+            return out
         if not self._committed:
             self._commit()
         for s in range(0, n, CHUNK):
@@ -224,6 +265,18 @@ class RayTracer:
             out[s:e] = self._scene.run(o, d, dists=far, query="OCCLUDED") >= 0
         self._count(n)
         return out
+
+    @staticmethod
+    def _prepare_all(origins, dirs, tfar, n):
+        """float32 (n, 3) origins and directions (no copy when they already are), and tfar as
+        (values, step): one value (step 0) or one per ray (step 1)."""
+        o = np.ascontiguousarray(origins, dtype=np.float32).reshape(n, 3)
+        d = np.ascontiguousarray(dirs, dtype=np.float32).reshape(n, 3)
+        if tfar is None:
+            return o, d, _FAR1, 0
+        if np.ndim(tfar) == 0:
+            return o, d, np.full(1, tfar, np.float32), 0
+        return o, d, np.ascontiguousarray(tfar, dtype=np.float32).reshape(n), 1
 
     @staticmethod
     def _prepare(origins, dirs, tfar, s, e):

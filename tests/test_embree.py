@@ -1,0 +1,109 @@
+"""The compiled Embree path (uberbake.embree) against embreex's own ``run``: same scene, same
+hits, ray for ray; and a whole bake that does not depend on which of the two traced it."""
+from __future__ import annotations
+
+import glob
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import STAGES
+from uberbake import embree
+from uberbake.raytrace import RayTracer
+
+LINUX = sys.platform.startswith("linux")
+
+
+def test_available_on_linux_wheels():
+    """CI runs on Linux, where embreex's wheel ships the libembree4 this module binds to: the
+    fast path must be there (and pass its self-test), or the bake silently loses it."""
+    if not LINUX:
+        pytest.skip("the embreex wheel layout is checked on Linux")
+    assert embree.available()
+    assert RayTracer(np.zeros((1, 3, 3))).backend == "embree"
+
+
+def _rays(lo, hi, n, rng):
+    o = lo + (hi - lo) * rng.random((n, 3))
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return o, d
+
+
+@pytest.mark.parametrize("stage", ["cornell_box.usda", "two_rooms.usda", "level/level.usda"])
+def test_same_hits_as_embreex(stage):
+    if not embree.available():
+        pytest.skip("compiled Embree path unavailable")
+    from uberbake.usd_io.read import read_stage
+
+    s = read_stage(str(STAGES / stage))
+    rng = np.random.default_rng(5)
+    T = s.n_triangles
+    for include in (None, rng.random(T) < 0.5):
+        a = RayTracer(s.tri_vertices, include=include, backend="embree")
+        b = RayTracer(s.tri_vertices, include=include, backend="embreex")
+        o, d = _rays(s.bounds_min - 0.1, s.bounds_max + 0.1, 50_000, rng)
+        for tfar in (None, 0.3, rng.random(len(o)) * 2.0):
+            ha, hb = a.intersect(o, d, tfar), b.intersect(o, d, tfar)
+            hit = hb.tri >= 0
+            assert 0.05 < hit.mean()
+            np.testing.assert_array_equal(ha.tri, hb.tri)
+            np.testing.assert_array_equal(ha.t, hb.t)
+            for f in ("u", "v", "ng"):
+                np.testing.assert_array_equal(getattr(ha, f)[hit], getattr(hb, f)[hit])
+                assert not getattr(ha, f)[~hit].any()          # misses: zeros, documented
+            assert np.isinf(ha.t[~hit]).all()
+            np.testing.assert_array_equal(a.occluded(o, d, tfar), b.occluded(o, d, tfar))
+        assert a.rays_traced == b.rays_traced == 6 * len(o)
+
+
+def test_edges_and_empty_inputs():
+    if not embree.available():
+        pytest.skip("compiled Embree path unavailable")
+    tri = np.array([[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]])
+    tr = RayTracer(tri, backend="embree")
+    # float64 and non-contiguous inputs are converted; a ray stopping short of the plane misses
+    o = np.array([[0.25, 0.25, 0.0], [0.25, 0.25, 0.0]])[:, :]
+    d = np.asfortranarray([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    h = tr.intersect(o, d, np.array([2.0, 0.5]))
+    assert h.tri.tolist() == [0, -1] and h.t[0] == pytest.approx(1.0) and np.isinf(h.t[1])
+    assert h.u[0] == pytest.approx(0.25) and h.v[0] == pytest.approx(0.25)
+    assert tr.occluded(o, d, np.array([2.0, 0.5])).tolist() == [True, False]
+    # no rays; no triangles
+    assert tr.intersect(np.zeros((0, 3)), np.zeros((0, 3))).tri.shape == (0,)
+    empty = RayTracer(np.zeros((0, 3, 3)), backend="embree")
+    assert empty.intersect(o, d).tri.tolist() == [-1, -1] and not empty.occluded(o, d).any()
+    with pytest.raises(ValueError, match="backend"):
+        RayTracer(tri, backend="optix")
+
+
+def test_env_selects_embreex():
+    code = ("import numpy as np; from uberbake.raytrace import RayTracer; "
+            "print(RayTracer(np.zeros((1, 3, 3))).backend)")
+    env = {**os.environ, "UBERBAKE_EMBREE": "embreex"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "embreex"
+
+
+def test_bake_identical_with_either_backend(tmp_path, monkeypatch):
+    """The whole bake (gather, shadows, probes, placement rays) gives the same lightmap bits
+    whichever backend traced it."""
+    if not embree.available():
+        pytest.skip("compiled Embree path unavailable")
+    from uberbake.bake.pipeline import bake_stage
+    from uberbake.images import read_exr
+
+    chans = []
+    for backend in ("embree", "embreex"):
+        if backend == "embreex":
+            monkeypatch.setattr(embree, "available", lambda: False)
+        d = tmp_path / backend
+        d.mkdir()
+        bake_stage(str(STAGES / "cornell_box.usda"), str(d / "b.usda"), quality="draft", seed=3)
+        chans.append(read_exr(glob.glob(str(d / "lightmaps" / "*.exr"))[0])[0])
+    assert chans[0].keys() == chans[1].keys()
+    for k in chans[0]:
+        np.testing.assert_array_equal(chans[0][k], chans[1][k])
