@@ -181,6 +181,17 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
                     Base.occluded(t_, o, d)
                     t_.rays_traced = 0
 
+        def _spill(self, name, o, d, tfar, n):
+            ts = time.perf_counter()
+            arrs = [np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)]
+            if tfar is not None:
+                arrs.append(np.ascontiguousarray(np.broadcast_to(np.asarray(tfar, np.float32), (n,))))
+            with spill_lock:
+                for a_ in arrs:
+                    a_.tofile(spill)
+                records.append((self, name, n, tfar is not None, kern["name"]))
+                kern["spill"] += time.perf_counter() - ts
+
         def _query(self, name, o, d, tfar):
             fn = getattr(Base, name)
             out = fn(self, o, d, tfar)
@@ -188,18 +199,19 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
             if n == 0:
                 return out
             if kern["depth"]:
-                ts = time.perf_counter()
-                arrs = [np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)]
-                if tfar is not None:
-                    arrs.append(np.ascontiguousarray(np.broadcast_to(np.asarray(tfar, np.float32), (n,))))
-                with spill_lock:
-                    for a_ in arrs:
-                        a_.tofile(spill)
-                    records.append((self, name, n, tfar is not None, kern["name"]))
-                    kern["spill"] += time.perf_counter() - ts
+                self._spill(name, o, d, tfar, n)
                 return out
             state["rays"] += n          # counted, not replayed: outside the ratio
             return out
+
+        def record_rays(self, o, d, tfar):
+            """The gather kernel traces inside its own compiled pass (``gather_kernels.gather_trace``)
+            and hands its rays here: they are replayed as the intersect queries they are."""
+            n = int(len(o))
+            if n and kern["depth"]:
+                self._spill("intersect", o, d, tfar, n)
+            elif n:
+                state["rays"] += n
 
         def intersect(self, o, d, tfar=None):
             return self._query("intersect", o, d, tfar)

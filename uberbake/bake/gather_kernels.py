@@ -18,9 +18,10 @@ import math
 import numpy as np
 
 from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
+from uberbake.embree import intersect_rays
 from uberbake.jit import kernel, sincos
 
-__all__ = ["uniform", "gather_rays", "front_hits", "footprints", "dense_terms"]
+__all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms"]
 
 _FAR = np.float32(np.finfo(np.float32).max / 4)
 _C00, _C1 = np.float32(Y00), np.float32(Y1)
@@ -299,3 +300,69 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
                 for t in range(g):
                     s += signs[t] * x[blocks[b, t], ch]
                 con[i, b, ch] += np.float32(s)
+
+
+@kernel
+def gather_trace(scene, gid, root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted, f, sh_order, w,
+                 ftab, itab, flat, radius, fill, cols, tw, status, tri_s, miss, miss_dirs, rec, sub):
+    """``gather_rays``, the Embree trace (``embree.intersect_rays``), ``front_hits`` and
+    ``footprints`` of a chunk, run sub-batch by sub-batch (about ``sub`` rays, whole receivers)
+    so that the rays and hits between them stay in the caches instead of going through
+    memory. Arguments as those kernels (scene, gid as ``intersect_rays``; cols, tw, status,
+    tri_s (n * k,) the chunk's outputs); miss (n * k,) int64 and miss_dirs (n * k, 3) float32:
+    the escaped rays (ascending) and their directions; rec (n * k, 7) float32 or (0, 7): when
+    it has rows, every ray's origin, direction and tfar are also written there (the bake
+    benchmark replays them). Returns (kept, hits, front hits, n_miss); every output is what
+    the separate kernels give (they are the ones called here).
+
+    (The kernels are called per sub-batch, not inlined per ray: a per-ray call of a helper
+    that takes arrays pays numba's reference counting on each of them, which measured 3x
+    slower for the footprint.)
+    """
+    n = nrm.shape[0]
+    k = w.shape[2]
+    B = max(1, sub // max(k, 1))
+    m = B * k
+    dirs = np.empty((m, 3), np.float32)
+    org = np.empty((m, 3), np.float32)
+    tfar = np.empty(m, np.float32)
+    ht = np.empty(m, np.int64)
+    hu = np.empty(m, np.float32)
+    hv = np.empty(m, np.float32)
+    htt = np.empty(m, np.float32)
+    hng = np.empty((m, 3), np.float32)
+    lmiss = np.empty(m, np.int64)
+    record = rec.shape[0] > 0
+    lhc = u_given.shape[0] > 0
+    kept = 0
+    n_hit = 0
+    n_front = 0
+    n_miss = 0
+    for i0 in range(0, n, B):
+        i1 = min(n, i0 + B)
+        mm = (i1 - i0) * k
+        a = i0 * k
+        ug = u_given[i0:i1] if lhc else u_given
+        kept += gather_rays(root, first + i0, grid_a, grid_b, ug, nrm[i0:i1], gnm[i0:i1], org_pos[i0:i1],
+                            tilted[i0:i1], f, sh_order, dirs[:mm], org[:mm], tfar[:mm], w[i0:i1])
+        intersect_rays(scene, org[:mm], dirs[:mm], tfar[:mm], 1, gid, ht[:mm], hu[:mm], hv[:mm], htt[:mm],
+                       hng[:mm])
+        nh, nf, nm = front_hits(ht[:mm], dirs[:mm], hng[:mm], tfar[:mm], tri_s[a:a + mm], lmiss[:mm])
+        footprints(tri_s[a:a + mm], hu[:mm], hv[:mm], ftab, itab, flat, radius, fill, cols[a:a + mm],
+                   tw[a:a + mm], status[a:a + mm])
+        for x in range(nm):
+            r = lmiss[x]
+            miss[n_miss + x] = a + r
+            miss_dirs[n_miss + x, 0] = dirs[r, 0]
+            miss_dirs[n_miss + x, 1] = dirs[r, 1]
+            miss_dirs[n_miss + x, 2] = dirs[r, 2]
+        if record:
+            for r in range(mm):
+                for c in range(3):
+                    rec[a + r, c] = org[r, c]
+                    rec[a + r, 3 + c] = dirs[r, c]
+                rec[a + r, 6] = tfar[r]
+        n_hit += nh
+        n_front += nf
+        n_miss += nm
+    return kept, n_hit, n_front, n_miss

@@ -71,12 +71,14 @@ import scipy.sparse as sp
 
 from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
-from uberbake.bake.gather_kernels import dense_terms, footprints, front_hits, gather_rays
+from uberbake.bake.gather_kernels import dense_terms, footprints, front_hits, gather_rays, gather_trace
 from uberbake.raytrace import ordered_map
 from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
 RNG_BLOCK = 256          # receivers per random stream (Latin-hypercube sample counts)
 _NO_UNIFORMS = np.zeros((0, 0, 2))
+_NO_RECORD = np.zeros((0, 7), np.float32)
+_SUB_RAYS = 2048         # rays per sub-batch of the fused gather kernel (its buffers: ~150 KB)
 _GATHER_RAYS = 1 << 20   # rays per block when applying the operator (bounds transient memory)
 _CHUNK_RAYS = 1 << 18     # default rays per traced batch
 
@@ -459,6 +461,11 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     stat_keys = ("traced", "hits", "escaped", "back_face", "unmapped", "rescued", "lost", "below_horizon",
                  "t_sample", "t_trace", "t_map")
 
+    # the compiled Embree path traces inside the gather kernel; a tracer may ask for the rays
+    # (``record_rays(org, dirs, tfar)``: the bake benchmark's raw replay)
+    fused = getattr(tracer, "backend", None) == "embree"
+    record = getattr(tracer, "record_rays", None)
+
     def one_chunk(s0):
         """Trace receivers s0..s0+chunk; writes only their rows of the outputs, returns counts."""
         s1 = min(n, s0 + chunk)
@@ -472,30 +479,44 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                 b1 = min(s1, b0 + RNG_BLOCK)
                 brng = np.random.default_rng(np.random.SeedSequence(root, spawn_key=(b0 // RNG_BLOCK,)))
                 u_given[b0 - s0:b1 - s0] = stratified_2d(b1 - b0, N, brng)
-        dflat = np.empty((nr * N, 3), np.float32)
-        org = np.empty((nr * N, 3), np.float32)
-        tfar = np.empty(nr * N, np.float32)
         w = ray_w[s0:s1]
         org_pos = tracer.offset(pos[s0:s1], gnm[s0:s1]).astype(np.float32)
-        n_traced = int(gather_rays(np.uint64(root), s0, grid[0] if grid else 0, grid[1] if grid else 1, u_given,
-                                   nrm[s0:s1], gnm32[s0:s1], org_pos, tilted[s0:s1], f_cos, sh_order,
-                                   dflat, org, tfar, w))
-        t1 = time.perf_counter()
-        hits = tracer.intersect(org, dflat, tfar)
-        t2 = time.perf_counter()
-        del org
-
+        a, b = s0 * N, s1 * N
+        status = np.empty(nr * N, np.int8)
         tri_s = np.empty(nr * N, np.int64)
         miss = np.empty(nr * N, np.int64)
-        n_hit, n_front, n_miss = front_hits(hits.tri, dflat, hits.ng, tfar, tri_s, miss)
+        ga, gb = (grid[0], grid[1]) if grid else (0, 1)
+        if fused:
+            # generation, trace, front test and footprint in one compiled pass per ray
+            miss_dirs = np.empty((nr * N, 3), np.float32)
+            rec = np.empty((nr * N, 7), np.float32) if record is not None else _NO_RECORD
+            n_traced, n_hit, n_front, n_miss = gather_trace(
+                tracer._scene.handle, tracer._global, np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1],
+                gnm32[s0:s1], org_pos, tilted[s0:s1], f_cos, sh_order, w, lookup._rows.view(np.float32),
+                lookup._rows, lookup._flat, lookup.search_radius, n_tex, taps[a:b], tap_w[a:b], status, tri_s,
+                miss, miss_dirs, rec, _SUB_RAYS)
+            tracer._count(nr * N)
+            if record is not None:
+                record(rec[:, 0:3], rec[:, 3:6], rec[:, 6])
+            t1, t2 = t0, time.perf_counter()          # the fused pass is counted as trace time
+        else:
+            dflat = np.empty((nr * N, 3), np.float32)
+            org = np.empty((nr * N, 3), np.float32)
+            tfar = np.empty(nr * N, np.float32)
+            n_traced = int(gather_rays(np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1], gnm32[s0:s1], org_pos,
+                                       tilted[s0:s1], f_cos, sh_order, dflat, org, tfar, w))
+            t1 = time.perf_counter()
+            hits = tracer.intersect(org, dflat, tfar)
+            t2 = time.perf_counter()
+            del org
+            n_hit, n_front, n_miss = front_hits(hits.tri, dflat, hits.ng, tfar, tri_s, miss)
+            lookup._footprint_into(tri_s, hits.u, hits.v, taps[a:b], tap_w[a:b], status, n_tex)
+            miss_dirs = dflat[miss[:n_miss]]
         cst["traced"] = n_traced
         cst["hits"] = n_hit
         cst["escaped"] = n_traced - n_hit
         cst["back_face"] = n_hit - n_front
         cst["below_horizon"] = nr * N - n_traced
-        a, b = s0 * N, s1 * N
-        status = np.empty(nr * N, np.int8)
-        lookup._footprint_into(tri_s, hits.u, hits.v, taps[a:b], tap_w[a:b], status, n_tex)
         if n_front:
             cnt = np.bincount(status, minlength=4)
             cst["unmapped"] = int(cnt[3]) - (nr * N - n_front)     # non-front rays are status 3
@@ -513,7 +534,7 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         if sky is not None and n_miss:
             mi = miss[:n_miss]
             acc = np.zeros((nr, C, 3))
-            Ls = np.ascontiguousarray(sky(dflat[mi]), np.float32).reshape(-1, 3)
+            Ls = np.ascontiguousarray(sky(miss_dirs[:n_miss]), np.float32).reshape(-1, 3)
             dense_terms(w, mi, Ls, con_blocks, con_signs, acc, sky_con[s0:s1])
             sky_E[s0:s1] = acc[:, 0]
             sky_SH[s0:s1] = acc[:, 1:]
