@@ -204,14 +204,15 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
             state["rays"] += n          # counted, not replayed: outside the ratio
             return out
 
-        def record_rays(self, o, d, tfar):
+        def record_rays(self, make):
             """The gather kernel traces inside its own compiled pass (``gather_kernels.gather_trace``)
-            and hands its rays here: they are replayed as the intersect queries they are."""
-            n = int(len(o))
-            if n and kern["depth"]:
-                self._spill("intersect", o, d, tfar, n)
-            elif n:
-                state["rays"] += n
+            and hands over, per chunk, how to make its rays again: kept (no per-ray cost to the
+            bake) and replayed, the rays regenerated untimed, as the intersect queries they were."""
+            if kern["depth"]:
+                with spill_lock:
+                    records.append((self, "intersect", make, None, kern["name"]))
+            else:
+                state["rays"] += len(make()[0])
 
         def intersect(self, o, d, tfar=None):
             return self._query("intersect", o, d, tfar)
@@ -228,9 +229,12 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
         spill.seek(0)
         jobs = []
         for tr, name, n, has_tfar, key in records:
-            o = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
-            d = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
-            far = np.fromfile(spill, np.float32, n) if has_tfar else None
+            if callable(n):               # a fused gather chunk: regenerate its rays (untimed)
+                o, d, far = n()
+            else:
+                o = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
+                d = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)
+                far = np.fromfile(spill, np.float32, n) if has_tfar else None
             jobs.append((tr, getattr(Base, name), o, d, far, key))
         if jobs:
             def replay(twin):

@@ -91,8 +91,9 @@ def _measure(calls, fn, threads, repeat):
             return orig(self, o, d, tfar)
         return orig, q
 
-    def rays(self, o, d, tfar):              # the fused gather kernel's rays
-        log.append((self, "intersect", np.array(o, np.float32), np.array(d, np.float32), np.array(tfar, np.float32)))
+    def rays(self, make):                    # the fused gather kernel's rays, regenerated
+        o, d, tfar = make()
+        log.append((self, "intersect", o, d, tfar))
 
     def run():
         t = time.process_time()

@@ -304,16 +304,14 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
 
 @kernel
 def gather_trace(scene, gid, root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted, f, sh_order, w,
-                 ftab, itab, flat, radius, fill, cols, tw, status, tri_s, miss, miss_dirs, rec, sub):
+                 ftab, itab, flat, radius, fill, cols, tw, status, tri_s, miss, miss_dirs, sub):
     """``gather_rays``, the Embree trace (``embree.intersect_rays``), ``front_hits`` and
     ``footprints`` of a chunk, run sub-batch by sub-batch (about ``sub`` rays, whole receivers)
     so that the rays and hits between them stay in the caches instead of going through
     memory. Arguments as those kernels (scene, gid as ``intersect_rays``; cols, tw, status,
     tri_s (n * k,) the chunk's outputs); miss (n * k,) int64 and miss_dirs (n * k, 3) float32:
-    the escaped rays (ascending) and their directions; rec (n * k, 7) float32 or (0, 7): when
-    it has rows, every ray's origin, direction and tfar are also written there (the bake
-    benchmark replays them). Returns (kept, hits, front hits, n_miss); every output is what
-    the separate kernels give (they are the ones called here).
+    the escaped rays (ascending) and their directions. Returns (kept, hits, front hits,
+    n_miss); every output is what the separate kernels give (they are the ones called here).
 
     (The kernels are called per sub-batch, not inlined per ray: a per-ray call of a helper
     that takes arrays pays numba's reference counting on each of them, which measured 3x
@@ -332,7 +330,6 @@ def gather_trace(scene, gid, root, first, grid_a, grid_b, u_given, nrm, gnm, org
     htt = np.empty(m, np.float32)
     hng = np.empty((m, 3), np.float32)
     lmiss = np.empty(m, np.int64)
-    record = rec.shape[0] > 0
     lhc = u_given.shape[0] > 0
     kept = 0
     n_hit = 0
@@ -356,12 +353,6 @@ def gather_trace(scene, gid, root, first, grid_a, grid_b, u_given, nrm, gnm, org
             miss_dirs[n_miss + x, 0] = dirs[r, 0]
             miss_dirs[n_miss + x, 1] = dirs[r, 1]
             miss_dirs[n_miss + x, 2] = dirs[r, 2]
-        if record:
-            for r in range(mm):
-                for c in range(3):
-                    rec[a + r, c] = org[r, c]
-                    rec[a + r, 3 + c] = dirs[r, c]
-                rec[a + r, 6] = tfar[r]
         n_hit += nh
         n_front += nf
         n_miss += nm

@@ -57,14 +57,16 @@ spawn_key=(b,))``. Results are therefore bit-identical for a given seed whatever
 independent task.
 
 The per-ray work on either side of the Embree call (ray generation and operator weights,
-front-face test, hit -> texel footprint) is compiled (``uberbake.bake.gather_kernels``):
-one pass per ray, no temporaries (docs/bake-benchmark.md has the before/after).
+front-face test, hit -> texel footprint) is compiled (``uberbake.bake.gather_kernels``); with
+the compiled Embree path the trace runs inside the same kernel, sub-batch by sub-batch
+(``gather_trace``), so rays and hits never leave the caches (docs/transport.md,
+docs/bake-benchmark.md has the before/after).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -77,7 +79,6 @@ from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
 RNG_BLOCK = 256          # receivers per random stream (Latin-hypercube sample counts)
 _NO_UNIFORMS = np.zeros((0, 0, 2))
-_NO_RECORD = np.zeros((0, 7), np.float32)
 _SUB_RAYS = 2048         # rays per sub-batch of the fused gather kernel (its buffers: ~150 KB)
 _GATHER_RAYS = 1 << 20   # rays per block when applying the operator (bounds transient memory)
 _CHUNK_RAYS = 1 << 18     # default rays per traced batch
@@ -378,6 +379,18 @@ def _tri_emission(scene) -> np.ndarray:
     return np.vstack([out, np.zeros((1, 3), np.float32)])
 
 
+def _chunk_rays(root, s0, ga, gb, u_given, nrm, gnm32, org_pos, tilted, f_cos, sh_order, N):
+    """The rays ``gather_trace`` traced for one chunk (the same ``gather_rays`` call on the same
+    inputs): (org, dirs, tfar) float32."""
+    nr = nrm.shape[0]
+    dirs = np.empty((nr * N, 3), np.float32)
+    org = np.empty((nr * N, 3), np.float32)
+    tfar = np.empty(nr * N, np.float32)
+    w = np.empty((nr, 1 + n_coeffs(sh_order), N), np.float32)
+    gather_rays(np.uint64(root), s0, ga, gb, u_given, nrm, gnm32, org_pos, tilted, f_cos, sh_order, dirs, org, tfar, w)
+    return org, dirs, tfar
+
+
 def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_normal, receivers_geo_normal=None,
                     *, n_rays: int, rng: np.random.Generator, sky=None, chunk_receivers: int | None = None,
                     sh_order: int = 1, cosine_fraction: float = 0.75, progress=None,
@@ -386,7 +399,12 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
 
     Parameters
     ----------
-    tracer : raytrace.RayTracer over ``scene.tri_vertices`` (global triangle ids).
+    tracer : raytrace.RayTracer over ``scene.tri_vertices`` (global triangle ids). With its
+        ``embree`` backend the chunks trace inside ``gather_kernels.gather_trace`` (one
+        compiled pass per sub-batch); any other tracer is called through ``intersect``. A
+        tracer with a ``record_rays(make)`` method is handed, per chunk of the fused pass, a
+        ``make() -> (org, dirs, tfar)`` that regenerates exactly the rays it traced (the
+        bake benchmark's raw replay).
     scene : BakeScene (``tri_material`` / ``materials`` give the hit emission).
     atlas, texels : receivers.Atlas / receivers.Texels (the operator's columns).
     receivers_pos : (n, 3) float world positions.
@@ -461,8 +479,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     stat_keys = ("traced", "hits", "escaped", "back_face", "unmapped", "rescued", "lost", "below_horizon",
                  "t_sample", "t_trace", "t_map")
 
-    # the compiled Embree path traces inside the gather kernel; a tracer may ask for the rays
-    # (``record_rays(org, dirs, tfar)``: the bake benchmark's raw replay)
+    # the compiled Embree path traces inside the gather kernel; a tracer may ask how to make
+    # each chunk's rays again (``record_rays(make)``, ``make() -> (org, dirs, tfar)``: the bake
+    # benchmark's raw replay), which costs the bake nothing per ray
     fused = getattr(tracer, "backend", None) == "embree"
     record = getattr(tracer, "record_rays", None)
 
@@ -489,15 +508,15 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         if fused:
             # generation, trace, front test and footprint in one compiled pass per ray
             miss_dirs = np.empty((nr * N, 3), np.float32)
-            rec = np.empty((nr * N, 7), np.float32) if record is not None else _NO_RECORD
             n_traced, n_hit, n_front, n_miss = gather_trace(
                 tracer._scene.handle, tracer._global, np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1],
                 gnm32[s0:s1], org_pos, tilted[s0:s1], f_cos, sh_order, w, lookup._rows.view(np.float32),
                 lookup._rows, lookup._flat, lookup.search_radius, n_tex, taps[a:b], tap_w[a:b], status, tri_s,
-                miss, miss_dirs, rec, _SUB_RAYS)
+                miss, miss_dirs, _SUB_RAYS)
             tracer._count(nr * N)
-            if record is not None:
-                record(rec[:, 0:3], rec[:, 3:6], rec[:, 6])
+            if record is not None:          # how to make this chunk's rays again, for a replay
+                record(partial(_chunk_rays, root, s0, ga, gb, u_given, nrm[s0:s1], gnm32[s0:s1], org_pos,
+                               tilted[s0:s1], f_cos, sh_order, N))
             t1, t2 = t0, time.perf_counter()          # the fused pass is counted as trace time
         else:
             dflat = np.empty((nr * N, 3), np.float32)
