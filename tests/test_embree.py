@@ -107,3 +107,33 @@ def test_bake_identical_with_either_backend(tmp_path, monkeypatch):
     assert chans[0].keys() == chans[1].keys()
     for k in chans[0]:
         np.testing.assert_array_equal(chans[0][k], chans[1][k])
+
+
+def test_kernel_cache_stamp_covers_every_kernel_module(tmp_path):
+    """uberbake.jit drops every kernel module's numba cache together when any of their
+    sources changes (numba alone checks a kernel's own file, not its callees'): the list must
+    name every module that defines kernels, and a changed source must drop the caches."""
+    import pathlib
+    import shutil
+
+    from uberbake import jit
+
+    pkg = pathlib.Path(jit.__file__).parent
+    defining = sorted(str(p.relative_to(pkg)) for p in pkg.rglob("*.py")
+                      if "@kernel" in p.read_text() or p.name == "jit.py")
+    assert sorted(jit.KERNEL_MODULES) == defining
+    # a copy of the package: stamp written, then a source edit drops the caches
+    copy = tmp_path / "uberbake"
+    shutil.copytree(pkg, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    fake = copy / "bake" / "__pycache__" / "gather_kernels.gather_trace-1.py311.nbi"
+    fake.parent.mkdir()
+    code = ("import importlib.util, sys; spec = importlib.util.spec_from_file_location('j', sys.argv[1]); "
+            "m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m); print(m._DROPPED)")
+    run = lambda: subprocess.run([sys.executable, "-c", code, str(copy / "jit.py")], capture_output=True,
+                                 text=True, check=True).stdout.split()
+    fake.write_text("x")
+    assert run() == ["True"] and not fake.exists()         # first import: no stamp yet, caches dropped
+    fake.write_text("x")
+    assert run() == ["False"] and fake.exists()            # same sources: kept
+    (copy / "embree.py").write_text((copy / "embree.py").read_text() + "\n# changed\n")
+    assert run() == ["True"] and not fake.exists()         # a callee's module changed: dropped

@@ -588,6 +588,7 @@ def measure(R=48, n_rays=256, sub=1, seed=0):
     batches = [b() if callable(b) else b for b in batches]
     raw = {}
     for name, t_ in (("embreex", twin), ("embree", RayTracer(scene.tri_vertices, diagonal=scene.diagonal))):
+        t_.intersect(np.full((1, 3), 0.5), np.eye(3)[:1])      # loads the query kernel, untimed
         t = time.perf_counter()
         for o, d, far in batches:
             RayTracer.intersect(t_, o, d, far)

@@ -204,18 +204,20 @@ def intersect_rays(scene, org, dirs, tfar, tstep, gid, tri, u, v, t, ng):
 
     scene : ``Scene.handle``; org, dirs (m, 3) float32; tfar (m,) float32 read at
     ``r * tstep`` (tstep 0: one value for every ray); gid (T,) int64 global id of Embree
-    primitive p. Outputs (m,): tri int64 (-1 on a miss), u, v, t float32 (0, 0, inf on a
+    primitive p, or (0,) when they are the same (a random gather into a large ``gid`` costs a
+    cache miss per ray). Outputs (m,): tri int64 (-1 on a miss), u, v, t float32 (0, 0, inf on a
     miss), ng (m, 3) float32 unnormalised geometric normal (0 on a miss).
     """
     buf = np.empty(48, np.float32)
     rh, ri, addr = _ray_words(buf)
+    ident = 1 if gid.shape[0] == 0 else 0          # no mapping: Embree's id is the global one
     for r in range(org.shape[0]):
         _set_ray(rh, ri, org, dirs, tfar, tstep, r)
         ri[17], ri[18], ri[19] = INVALID, INVALID, INVALID
         _intersect1(scene, addr, 0)
         p = ri[17]
         if p != INVALID:
-            tri[r] = gid[p]
+            tri[r] = gid[p] if ident == 0 else np.int64(p)
             u[r], v[r], t[r] = rh[15], rh[16], rh[8]
             ng[r, 0], ng[r, 1], ng[r, 2] = rh[12], rh[13], rh[14]
         else:

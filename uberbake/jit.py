@@ -24,10 +24,22 @@ Rules for a kernel:
 
 ``numba`` is imported only by modules that hold kernels (the bake), not by
 ``import uberbake``, so ``uberbake inspect`` does not pay its import (~0.3 s).
+
+Cache invalidation: numba checks a cached kernel against its own source file only, so a kernel
+that calls one in another module (``gather_kernels.gather_trace`` calls
+``embree.intersect_rays``; most call ``sincos`` here) would keep the callee's old machine code
+after that module changes, silently or as a crash (seen in the fourth session). On import this
+module hashes the sources of every kernel module (``KERNEL_MODULES``, with numba's version) and,
+when the hash differs from the one stored beside the caches, drops the caches of all of them at
+once. A read-only install (numba then caches per user) is left to numba's own per-file check:
+reinstalling rewrites every file.
 """
 from __future__ import annotations
 
+import glob
+import hashlib
 import math
+import os
 
 import numba
 import numpy as np
@@ -35,6 +47,48 @@ import numpy as np
 __all__ = ["kernel", "sincos"]
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath=False, boundscheck=False)
+
+# every module that defines kernels, relative to the package (tests/test_embree.py checks the list)
+KERNEL_MODULES = ("jit.py", "embree.py", "bake/gather_kernels.py", "bake/direct_kernels.py",
+                  "usd_io/read_kernels.py")
+_STAMP = "uberbake-kernels.stamp"
+
+
+def _drop_stale_caches() -> bool:
+    """Drop the in-tree numba caches of every kernel module when any of their sources (or
+    numba) changed since they were written (module docstring). Returns whether it dropped."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256(numba.__version__.encode())
+    try:
+        for rel in KERNEL_MODULES:
+            with open(os.path.join(root, rel), "rb") as f:
+                h.update(rel.encode() + b"\0" + f.read())
+    except OSError:
+        return False
+    stamp = h.hexdigest()
+    marker = os.path.join(root, "__pycache__", _STAMP)
+    try:
+        with open(marker) as f:
+            if f.read().strip() == stamp:
+                return False
+    except OSError:
+        pass
+    try:
+        for rel in KERNEL_MODULES:
+            mod = os.path.splitext(os.path.basename(rel))[0]
+            for f in glob.glob(os.path.join(root, os.path.dirname(rel), "__pycache__", mod + ".*.nb[ic]")):
+                os.remove(f)
+        os.makedirs(os.path.dirname(marker), exist_ok=True)
+        tmp = f"{marker}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            f.write(stamp)
+        os.replace(tmp, marker)
+    except OSError:                 # read-only install: numba's own per-file check applies
+        return False
+    return True
+
+
+_DROPPED = _drop_stale_caches()      # once per process, before any kernel is loaded
 
 
 def kernel(fn=None, **options):

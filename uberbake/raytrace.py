@@ -36,6 +36,7 @@ CHUNK = 1 << 20
 _ULP_FACTOR = 64.0 * 2.0**-23
 _DIAG_FACTOR = 1e-6
 _FAR1 = np.full(1, np.finfo(np.float32).max / 4, np.float32)     # tfar when none is given
+_NO_IDS = np.zeros(0, np.int64)
 
 
 def ray_threads() -> int:
@@ -143,6 +144,8 @@ class RayTracer:
             self._global = np.arange(tri_vertices.shape[0], dtype=np.int64)
         else:
             self._global = np.flatnonzero(np.asarray(include, dtype=bool)).astype(np.int64)
+        # the compiled queries skip the id mapping when it is the identity
+        self._gid = _NO_IDS if include is None or len(self._global) == tri_vertices.shape[0] else self._global
         tris = np.ascontiguousarray(tri_vertices[self._global], dtype=np.float32)
         if diagonal is None:
             if tri_vertices.size:
@@ -222,7 +225,7 @@ class RayTracer:
             from uberbake.embree import intersect_rays
 
             o, d, far, step = self._prepare_all(origins, dirs, tfar, n)
-            intersect_rays(self._scene.handle, o, d, far, step, self._global, tri, u, v, t, ng)
+            intersect_rays(self._scene.handle, o, d, far, step, self._gid, tri, u, v, t, ng)
             self._count(n)
             return Hits(tri, u, v, t, ng)
         if not self._committed:

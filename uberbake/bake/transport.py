@@ -509,7 +509,7 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
             # generation, trace, front test and footprint in one compiled pass per ray
             miss_dirs = np.empty((nr * N, 3), np.float32)
             n_traced, n_hit, n_front, n_miss = gather_trace(
-                tracer._scene.handle, tracer._global, np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1],
+                tracer._scene.handle, tracer._gid, np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1],
                 gnm32[s0:s1], org_pos, tilted[s0:s1], f_cos, sh_order, w, lookup._rows.view(np.float32),
                 lookup._rows, lookup._flat, lookup.search_radius, n_tex, taps[a:b], tap_w[a:b], status, tri_s,
                 miss, miss_dirs, _SUB_RAYS)
