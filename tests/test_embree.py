@@ -88,9 +88,10 @@ def test_env_selects_embreex():
     assert out.stdout.strip() == "embreex"
 
 
-def test_bake_identical_with_either_backend(tmp_path, monkeypatch):
-    """The whole bake (gather, shadows, probes, placement rays) gives the same lightmap bits
-    whichever backend traced it."""
+@pytest.mark.parametrize("stage", ["cornell_box.usda", "furnace.usda"])
+def test_bake_identical_with_either_backend(tmp_path, monkeypatch, stage):
+    """The whole bake (gather, shadows, probes, placement rays; the furnace's emissive walls)
+    gives the same lightmap bits whichever backend traced it."""
     if not embree.available():
         pytest.skip("compiled Embree path unavailable")
     from uberbake.bake.pipeline import bake_stage
@@ -102,7 +103,7 @@ def test_bake_identical_with_either_backend(tmp_path, monkeypatch):
             monkeypatch.setattr(embree, "available", lambda: False)
         d = tmp_path / backend
         d.mkdir()
-        bake_stage(str(STAGES / "cornell_box.usda"), str(d / "b.usda"), quality="draft", seed=3)
+        bake_stage(str(STAGES / stage), str(d / "b.usda"), quality="draft", seed=3)
         chans.append(read_exr(glob.glob(str(d / "lightmaps" / "*.exr"))[0])[0])
     assert chans[0].keys() == chans[1].keys()
     for k in chans[0]:
