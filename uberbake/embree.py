@@ -129,13 +129,12 @@ def available() -> bool:
                 return False
         except (OSError, AttributeError):
             return False
-        _state["ok"] = True            # provisionally, for the self-test's Scene
-    try:
-        ok = _self_test()
-    except Exception:                  # pragma: no cover - a library this module does not know
-        ok = False
-    _state["ok"] = ok
-    return ok
+        try:                           # under the lock: no caller sees True before the test
+            ok = _self_test()
+        except Exception:              # pragma: no cover - a library this module does not know
+            ok = False
+        _state["ok"] = ok
+        return ok
 
 
 class Scene:
