@@ -4,9 +4,10 @@
 per ray it also copies the ray into a ``RTCRayHit``, writes seven output arrays, and
 ``raytrace.RayTracer`` then remaps and copies them again: about 30-40 ns per ray on top of
 Embree's own traversal (docs/bake-benchmark.md, "The Embree call"). This module calls the
-same functions of the same Embree library (the ``libembree4`` that embreex links, found among
-the libraries the process has loaded) from numba loops, writing the answers straight into
-the caller's arrays. It reimplements nothing of Embree or of embreex's scene set-up: the
+same Embree library (the ``libembree4`` that embreex links, found among the libraries the
+process has loaded) from numba loops, in packets of eight rays (``rtcIntersect8`` /
+``rtcOccluded8``: the kernels' rays come in coherent runs), writing the answers straight
+into the caller's arrays. It reimplements nothing of Embree or of embreex's scene set-up: the
 scene is built exactly as ``embreex.mesh_construction.TriangleMesh`` builds it (one
 triangle geometry, float3 vertices with a 16-byte stride, uint3 indices, the robust scene
 flag embreex sets), so the BVH and every hit are the same; ``tests/test_embree.py`` checks
@@ -16,9 +17,10 @@ hit for hit against embreex.
 be found, when its self-test fails (a struct layout that differs from Embree 4's), or when
 ``UBERBAKE_EMBREE=embreex`` is set.
 
-Struct layout (Embree 4 ``rtcore_ray.h``, 16-byte aligned): ``RTCRay`` = org xyz, tnear,
-dir xyz, time, tfar (float32), mask, id, flags (uint32): words 0-11; ``RTCHit`` = Ng xyz,
-u, v (float32), primID, geomID, instID[1] (uint32): words 12-19.
+Struct layout (Embree 4 ``rtcore_ray.h``, 32-byte aligned, structure of arrays): ``RTCRay8``
+= org xyz, tnear, dir xyz, time, tfar (float32[8] each), mask, id, flags (uint32[8]): words
+0-95; ``RTCHit8`` = Ng xyz, u, v (float32[8]), primID, geomID, instID[1] (uint32[8]): words
+96-159. The valid mask is int32[8], -1 for a live lane.
 """
 from __future__ import annotations
 
@@ -39,8 +41,6 @@ _BUFFER_INDEX, _BUFFER_VERTEX = 0, 1        # RTCBufferType
 _GEOMETRY_TRIANGLE = 0                      # RTCGeometryType
 _SCENE_FLAG_ROBUST = 1 << 2                 # RTCSceneFlags (embreex's default, robust=True)
 
-_intersect1 = types.ExternalFunction("rtcIntersect1", types.void(types.uintp, types.uintp, types.uintp))
-_occluded1 = types.ExternalFunction("rtcOccluded1", types.void(types.uintp, types.uintp, types.uintp))
 
 _state: dict = {}
 _lock = threading.Lock()
@@ -88,7 +88,7 @@ def _setup(path: str):
         fn.restype, fn.argtypes = res, args
     import llvmlite.binding as llvm
 
-    llvm.load_library_permanently(path)      # the kernels call rtcIntersect1/rtcOccluded1 by name
+    llvm.load_library_permanently(path)      # the kernels call rtcIntersect8/rtcOccluded8 by name
     return lib
 
 
@@ -148,7 +148,7 @@ class Scene:
         lib, dev = _state["lib"], _state["device"]
         tris = np.asarray(tris, np.float32).reshape(-1, 3, 3)
         nt = int(tris.shape[0])
-        self._lib = lib
+        self._release, self._vp = lib.rtcReleaseScene, ctypes.c_void_p
         self.handle = 0
         scene = lib.rtcNewScene(dev)
         if not scene:
@@ -177,29 +177,56 @@ class Scene:
 
     def __del__(self):
         if self.handle:
-            self._lib.rtcReleaseScene(ctypes.c_void_p(self.handle))
+            self._release(self._vp(self.handle))   # bound here: module globals may be gone at exit
             self.handle = 0
 
 
-@kernel(inline="always")
-def _ray_words(buf):
-    """A 16-byte aligned (32,) float32 view of buf (48,) and its uint32 view and address."""
-    o = ((16 - buf.ctypes.data % 16) % 16) // 4
-    rh = buf[o:o + 32]
-    return rh, rh.view(np.uint32), rh.ctypes.data
+# Rays go to Embree in packets of PACKET (``rtcIntersect8`` / ``rtcOccluded8``). The kernels'
+# rays come in runs that share an origin and point at one light or one hemisphere (a
+# receiver's samples, ``direct_kernels`` / ``gather_kernels``), and a packet traverses the
+# BVH once for all its rays: on level.usda's draft rays, 82 -> 32 ns per shadow ray and
+# 108 -> 83 ns per gather ray against ``rtcIntersect1`` one by one, with the same answers
+# (docs/bake-benchmark.md, "Packets"). 8 is AVX2's native width; AVX-512's 16 measured no
+# faster for occlusion and slower for closest hits. Embree answers a packet as it answers
+# its rays one at a time (tests/test_embree.py checks against embreex's single rays).
+PACKET = 8
+_RAY_WORDS = 12 * PACKET            # RTCRay8: 12 SoA fields (org xyz, tnear, dir xyz, time, tfar, mask, id, flags)
+_RAYHIT_WORDS = 20 * PACKET         # RTCRayHit8: + RTCHit8 (Ng xyz, u, v, primID, geomID, instID[1])
+_valid_sig = types.void(types.uintp, types.uintp, types.uintp, types.uintp)
+_intersect8 = types.ExternalFunction("rtcIntersect8", _valid_sig)
+_occluded8 = types.ExternalFunction("rtcOccluded8", _valid_sig)
 
 
 @kernel(inline="always")
-def _set_ray(rh, ri, org, dirs, tfar, tstep, r):
-    rh[0], rh[1], rh[2], rh[3] = org[r, 0], org[r, 1], org[r, 2], np.float32(0.0)
-    rh[4], rh[5], rh[6], rh[7] = dirs[r, 0], dirs[r, 1], dirs[r, 2], np.float32(0.0)
-    rh[8] = tfar[r * tstep]
-    ri[9], ri[10], ri[11] = INVALID, np.uint32(0), np.uint32(0)
+def _aligned(buf, n):
+    """A 64-byte aligned (n,) view of buf (at least n + 16 words) and its address."""
+    o = ((64 - buf.ctypes.data % 64) % 64) // 4
+    a = buf[o:o + n]
+    return a, a.ctypes.data
+
+
+@kernel(inline="always")
+def _load_packet(R, Ri, V, org, dirs, tfar, tstep, s, c):
+    """Rays s..s+c-1 into the SoA packet R (float32 words) / Ri (their uint32 view); lanes
+    past c are switched off in the valid mask V (-1 on, 0 off)."""
+    W = PACKET
+    for j in range(W):
+        if j < c:
+            r = s + j
+            R[j], R[W + j], R[2 * W + j] = org[r, 0], org[r, 1], org[r, 2]
+            R[4 * W + j], R[5 * W + j], R[6 * W + j] = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+            R[3 * W + j], R[7 * W + j] = np.float32(0.0), np.float32(0.0)        # tnear, time
+            R[8 * W + j] = tfar[r * tstep]
+            Ri[9 * W + j], Ri[10 * W + j], Ri[11 * W + j] = INVALID, np.uint32(0), np.uint32(0)
+            V[j] = -1
+        else:
+            V[j] = 0
 
 
 @kernel
 def intersect_rays(scene, org, dirs, tfar, tstep, gid, tri, u, v, t, ng):
-    """Closest hits of rays ``org + t dirs``, t in [0, tfar] (``rtcIntersect1`` per ray).
+    """Closest hits of rays ``org + t dirs``, t in [0, tfar] (``rtcIntersect8`` per PACKET
+    consecutive rays).
 
     scene : ``Scene.handle``; org, dirs (m, 3) float32; tfar (m,) float32 read at
     ``r * tstep`` (tstep 0: one value for every ray); gid (T,) int64 global id of Embree
@@ -207,31 +234,44 @@ def intersect_rays(scene, org, dirs, tfar, tstep, gid, tri, u, v, t, ng):
     cache miss per ray). Outputs (m,): tri int64 (-1 on a miss), u, v, t float32 (0, 0, inf on a
     miss), ng (m, 3) float32 unnormalised geometric normal (0 on a miss).
     """
-    buf = np.empty(48, np.float32)
-    rh, ri, addr = _ray_words(buf)
+    W = PACKET
+    R, addr = _aligned(np.empty(_RAYHIT_WORDS + 16, np.float32), _RAYHIT_WORDS)
+    Ri = R.view(np.uint32)
+    V, vaddr = _aligned(np.empty(W + 16, np.int32), W)
     ident = 1 if gid.shape[0] == 0 else 0          # no mapping: Embree's id is the global one
-    for r in range(org.shape[0]):
-        _set_ray(rh, ri, org, dirs, tfar, tstep, r)
-        ri[17], ri[18], ri[19] = INVALID, INVALID, INVALID
-        _intersect1(scene, addr, 0)
-        p = ri[17]
-        if p != INVALID:
-            tri[r] = gid[p] if ident == 0 else np.int64(p)
-            u[r], v[r], t[r] = rh[15], rh[16], rh[8]
-            ng[r, 0], ng[r, 1], ng[r, 2] = rh[12], rh[13], rh[14]
-        else:
-            tri[r] = -1
-            u[r], v[r], t[r] = np.float32(0.0), np.float32(0.0), np.float32(np.inf)
-            ng[r, 0], ng[r, 1], ng[r, 2] = np.float32(0.0), np.float32(0.0), np.float32(0.0)
+    m = org.shape[0]
+    for s in range(0, m, W):
+        c = min(W, m - s)
+        _load_packet(R, Ri, V, org, dirs, tfar, tstep, s, c)
+        for j in range(W):
+            Ri[17 * W + j], Ri[18 * W + j], Ri[19 * W + j] = INVALID, INVALID, INVALID
+        _intersect8(vaddr, scene, addr, 0)
+        for j in range(c):
+            r = s + j
+            p = Ri[17 * W + j]
+            if p != INVALID:
+                tri[r] = gid[p] if ident == 0 else np.int64(p)
+                u[r], v[r], t[r] = R[15 * W + j], R[16 * W + j], R[8 * W + j]
+                ng[r, 0], ng[r, 1], ng[r, 2] = R[12 * W + j], R[13 * W + j], R[14 * W + j]
+            else:
+                tri[r] = -1
+                u[r], v[r], t[r] = np.float32(0.0), np.float32(0.0), np.float32(np.inf)
+                ng[r, 0], ng[r, 1], ng[r, 2] = np.float32(0.0), np.float32(0.0), np.float32(0.0)
 
 
 @kernel
 def occluded_rays(scene, org, dirs, tfar, tstep, out):
-    """out[r] (bool) = something blocks ``org + t dirs`` for t in [0, tfar] (``rtcOccluded1``,
-    which sets tfar to -inf on a hit); arguments as ``intersect_rays``."""
-    buf = np.empty(48, np.float32)
-    rh, ri, addr = _ray_words(buf)
-    for r in range(org.shape[0]):
-        _set_ray(rh, ri, org, dirs, tfar, tstep, r)
-        _occluded1(scene, addr, 0)
-        out[r] = rh[8] < np.float32(0.0)
+    """out[r] (bool) = something blocks ``org + t dirs`` for t in [0, tfar] (``rtcOccluded8``
+    per PACKET consecutive rays; Embree sets an occluded ray's tfar to -inf); arguments as
+    ``intersect_rays``."""
+    W = PACKET
+    R, addr = _aligned(np.empty(_RAY_WORDS + 16, np.float32), _RAY_WORDS)
+    Ri = R.view(np.uint32)
+    V, vaddr = _aligned(np.empty(W + 16, np.int32), W)
+    m = org.shape[0]
+    for s in range(0, m, W):
+        c = min(W, m - s)
+        _load_packet(R, Ri, V, org, dirs, tfar, tstep, s, c)
+        _occluded8(vaddr, scene, addr, 0)
+        for j in range(c):
+            out[s + j] = R[8 * W + j] < np.float32(0.0)
