@@ -172,6 +172,52 @@ def test_cylinder_far_field():
     assert abs(res.E[:, 0].mean() - ref) < 5 * se + 2e-3 * ref, (res.E[:, 0].mean(), ref, se)
 
 
+def _cylinder_quadrature(m, radius, length, p, n, nx=800, nphi=1600):
+    """E at p (normal n) from a unit-radiance cylinder side under world_from_light m, by the
+    midpoint rule over the whole side (x, phi): independent of the sampler's visible arc."""
+    m3, o = m[:3, :3], m[3, :3]
+    xl = ((np.arange(nx) + 0.5) / nx - 0.5) * length
+    phi = (np.arange(nphi) + 0.5) / nphi * 2 * np.pi
+    X, P = np.meshgrid(xl, phi, indexing="ij")
+    c, s_ = np.cos(P)[..., None], np.sin(P)[..., None]
+    x = o + X[..., None] * m3[0] + radius * c * m3[1] + radius * s_ * m3[2]
+    dA = np.linalg.norm(np.cross(m3[0], -radius * s_ * m3[1] + radius * c * m3[2]), axis=-1)
+    a = np.linalg.inv(m3).T
+    nw = c * a[1] + s_ * a[2]
+    nw /= np.linalg.norm(nw, axis=-1, keepdims=True)
+    d = x - np.asarray(p, float)
+    r2 = (d * d).sum(-1)
+    w = d / np.sqrt(r2)[..., None]
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    cos_r = np.maximum(w @ n, 0.0)
+    cos_l = np.maximum(-(w * nw).sum(-1), 0.0)
+    return float((cos_r * cos_l / r2 * dA).sum() * (length / nx) * (2 * np.pi / nphi))
+
+
+@pytest.mark.parametrize("where", ["beside", "off_end", "grazing"])
+def test_cylinder_near_field_against_quadrature(where):
+    # a scaled, rotated cylinder close to the receiver: the sampler covers only the arc of
+    # the side that faces the receiver; the quadrature integrates the whole side
+    m = frame((0.0, 0.3, 1.2), rot_x(35) * np.array([[1.0], [1.5], [0.7]]))
+    p, n = {"beside": ((0.0, 0.0, 0.0), (0, 0, 1)), "off_end": ((0.9, 0.4, 0.6), (-1, 0, 1)),
+            "grazing": ((0.1, 0.0, 1.2), (0, 0, 1))}[where]          # the horizon halves the light
+    L = light("cylinder", m, 1.0, radius=0.1, length=0.8)
+    res = run([L], p, n)
+    ref = _cylinder_quadrature(m, 0.1, 0.8, p, n)
+    assert ref > 0
+    assert np.isfinite(res.E).all()
+    se = assert_mc(res.E[:, 0], ref, f"cylinder {where}")
+    assert se < 0.05 * ref                        # the estimator is not degenerate either
+
+
+def test_cylinder_receiver_inside_the_tube_sees_nothing():
+    # past the end of the cylinder, inside its cross-section: every side point faces away
+    L = light("cylinder", frame((0, 0, 1.0)), 1.0, radius=0.3, length=1.0)
+    res = run([L], (0.8, 0.0, 1.05), (-1, 0, 0))
+    assert np.all(res.E == 0) and np.isfinite(res.sh).all()
+    assert _cylinder_quadrature(frame((0, 0, 1.0)), 0.3, 1.0, (0.8, 0.0, 1.05), (-1, 0, 0)) == 0.0
+
+
 # -- distant and dome ----------------------------------------------------------------------
 def test_distant_with_angle_and_delta():
     # light emits along its -Z; rotate so it comes from 40 deg off the normal
@@ -446,8 +492,17 @@ def _sample_cylinder(light, p, u):
     r, ln = float(light.radius), float(light.length)
     if r <= 0 or ln <= 0:
         return None
+    a = np.linalg.inv(m3).T
+    a1, a2 = a[1], a[2]
+    # only the arc of the side that faces the receiver: |phi - phi0| < acos(r / D) in the
+    # light's local frame (D, phi0: the receiver's polar coordinates across the axis)
+    q1, q2 = (p - o) @ a1, (p - o) @ a2
+    dq = np.hypot(q1, q2)
+    outside = dq > r * (1.0 + 1e-9)
+    half = np.arccos(np.where(outside, r / np.where(outside, dq, 1.0), 1.0))
+    phi0 = np.arctan2(q2, q1)
     xl = (u[..., 0] - 0.5) * ln
-    phi = 2.0 * np.pi * u[..., 1]
+    phi = phi0[:, None] + half[:, None] * (2.0 * u[..., 1] - 1.0)
     cp, sp = np.cos(phi), np.sin(phi)
     rc, rs = r * cp, r * sp
     x = np.empty(xl.shape + (3,))
@@ -456,8 +511,6 @@ def _sample_cylinder(light, p, u):
     # normal: local (0, cos, sin) through the inverse transpose; the area Jacobian
     # |d/dx x d/dphi| = 2 pi r ln |cos (e0 x e2) - sin (e0 x e1)|: both as quadratic forms
     # in (cos, sin), so no per-sample (m, k, 3) cross product or norm is needed
-    a = np.linalg.inv(m3).T
-    a1, a2 = a[1], a[2]
     nn = np.sqrt(np.maximum(cp * cp * (a1 @ a1) + 2.0 * cp * sp * (a1 @ a2) + sp * sp * (a2 @ a2), 0.0))
     inv_nn = 1.0 / np.where(nn > 0, nn, 1.0)
     n_w = np.empty(x.shape)
@@ -466,11 +519,11 @@ def _sample_cylinder(light, p, u):
     c02 = np.cross(m3[0], m3[2])
     c01 = np.cross(m3[0], m3[1])
     jac2 = cp * cp * (c02 @ c02) - 2.0 * cp * sp * (c02 @ c01) + sp * sp * (c01 @ c01)
-    jac = (2.0 * np.pi * r * ln) * np.sqrt(np.maximum(jac2, 0.0))
+    jac = ((2.0 * np.pi * r * ln) * (half / np.pi))[:, None] * np.sqrt(np.maximum(jac2, 0.0))
     area_pdf = np.where(jac > 0, 1.0 / np.where(jac > 0, jac, 1.0), 0.0)
     wi, dist, pdf, ok = _area_to_solid(p, x, n_w, area_pdf)
     L = _ref_shaped_radiance(light, wi)
-    return wi, dist, L, pdf, ok, x
+    return wi, dist, L, pdf, ok & outside[:, None], x
 
 
 def _sample_distant(light, p, u):

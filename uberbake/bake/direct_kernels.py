@@ -432,8 +432,19 @@ def emit_sphere(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, f
 @kernel
 def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
                   o32, d32, t32, ri, si, wi, lw, cosp):
-    """Cylinder light (area sampled). lp: [o(3), m3 rows (9), a1(3), a2(3), a1.a1, a1.a2,
-    a2.a2, c02.c02, c02.c01, c01.c01, r, length, 2 pi r length] (27), a = inv(m3).T."""
+    """Cylinder light (area sampled over the part of the side that faces the receiver).
+    lp: [o(3), m3 rows (9), a1(3), a2(3), a1.a1, a1.a2, a2.a2, c02.c02, c02.c01, c01.c01, r,
+    length, 2 pi r length] (27), a = inv(m3).T.
+
+    In the light's local frame the side is (x, r cos phi, r sin phi) with outward normal
+    (0, cos phi, sin phi), and a receiver at local (qx, q1, q2) = (D cos phi0, D sin phi0)
+    across the axis sees exactly the points with D cos(phi - phi0) > r, whatever x is: the arc
+    |phi - phi0| < acos(r / D). An affine map keeps which side of a tangent plane a point is
+    on, so this holds through any scale or shear in m3. Sampling phi over that arc alone
+    (density 1 / (2 acos(r / D)) instead of 1 / (2 pi)) wastes no sample on the back of the
+    light (half of them, before) and lowers the variance; receivers with D <= r (inside the
+    tube's cross-section) see no emitting point.
+    """
     m, k = u.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     r_, ln, jac0 = lp[24], lp[25], lp[26]
@@ -444,12 +455,21 @@ def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp,
         ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
+        e0, e1, e2 = px - lp[0], py - lp[1], pz - lp[2]
+        q1 = e0 * lp[12] + e1 * lp[13] + e2 * lp[14]         # local coordinates across the axis
+        q2 = e0 * lp[15] + e1 * lp[16] + e2 * lp[17]
+        dq = math.sqrt(q1 * q1 + q2 * q2)
+        if not dq > r_ * (1.0 + 1e-9):
+            continue                                     # inside the tube: no side point faces it
+        half = math.acos(r_ / dq)                        # the visible arc is phi0 +- half
+        phi0 = math.atan2(q2, q1)
+        arc_jac0 = jac0 * (half / _PI)                   # 2 pi r ln over the arc's share of 2 pi
         ix, iy = 0, 0
         for s in range(k):
             u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             xl = (u0 - 0.5) * ln
-            phi = 2.0 * _PI * u1
+            phi = phi0 + half * (2.0 * u1 - 1.0)
             sp, cp = sincos(phi)
             rc, rs = r_ * cp, r_ * sp
             x0 = lp[0] + xl * lp[3] + rc * lp[6] + rs * lp[9]
@@ -470,7 +490,7 @@ def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp,
             if not cos_l > 1e-12:
                 continue
             jac2 = cp * cp * lp[21] - 2.0 * cp * sp * lp[22] + sp * sp * lp[23]
-            jac = jac0 * math.sqrt(max(jac2, 0.0))
+            jac = arc_jac0 * math.sqrt(max(jac2, 0.0))
             area_pdf = 1.0 / jac if jac > 0 else 0.0
             pdf = area_pdf * dist * dist / cos_l
             if check_L:
