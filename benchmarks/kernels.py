@@ -7,7 +7,8 @@ For each stage a draft bake runs once with every ``transport.build_transport`` a
 call is replayed ``--repeat`` times (best kept) with its Embree queries recorded, and
 those queries are replayed alone, timed the same way, as the raw figure. Times are
 process CPU seconds (``time.process_time``: less sensitive to other jobs on a shared box
-than wall time; with ``--threads`` > 1 they add up the threads). Prints ns per ray for the
+than wall time; with ``--threads`` > 1 they add up the threads; ``--wall`` times wall seconds
+instead, which is what shows how well a kernel spreads over the threads). Prints ns per ray for the
 kernel and for raw embreex (``EmbreeScene.run`` on an embreex twin of each tracer: issue #3's
 baseline) and their ratio (raw / kernel; the target is 0.8), and the same for the compiled
 Embree path alone (``uberbake.embree``, what the kernels themselves call).
@@ -64,7 +65,7 @@ def _capture(stage, quality):
     return calls, real
 
 
-def _measure(calls, fn, threads, repeat):
+def _measure(calls, fn, threads, repeat, clock=time.process_time):
     import uberbake.raytrace as rt
 
     Base = rt.RayTracer
@@ -96,10 +97,10 @@ def _measure(calls, fn, threads, repeat):
         log.append((self, "intersect", o, d, tfar))
 
     def run():
-        t = time.process_time()
+        t = clock()
         for a, k in calls:
             fn(*a, **{**k, "rng": copy.deepcopy(k["rng"]), "threads": threads})
-        return time.process_time() - t
+        return clock() - t
 
     run()                                            # loads / compiles the kernels
     saved = [record("intersect"), record("occluded")]
@@ -117,10 +118,10 @@ def _measure(calls, fn, threads, repeat):
         jobs = [(pick(tr), name, o, d, far) for tr, name, o, d, far in log]
         best = []
         for _ in range(repeat):
-            t = time.process_time()
+            t = clock()
             for _ in rt.ordered_map(lambda j: getattr(Base, j[1])(j[0], j[2], j[3], j[4]), jobs, threads):
                 pass
-            best.append(time.process_time() - t)
+            best.append(clock() - t)
         raw[key] = min(best)
     return n, bake, raw
 
@@ -131,7 +132,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quality", default="draft")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--wall", action="store_true", help="time wall seconds, not process CPU time")
     a = ap.parse_args(argv)
+    clock = time.perf_counter if a.wall else time.process_time
     print("| stage | kernel | rays | kernel ns/ray | raw embreex ns/ray | ratio | raw Embree (compiled) ns/ray "
           "| ratio to it |\n|---|---|---|---|---|---|---|---|")
     for stage in a.stages:
@@ -139,11 +142,12 @@ def main(argv=None) -> int:
         for key in ("gather", "shadow"):
             if not calls[key]:
                 continue
-            n, bake, raw = _measure(calls[key], real[key], a.threads, a.repeat)
+            n, bake, raw = _measure(calls[key], real[key], a.threads, a.repeat, clock)
             print(f"| {os.path.basename(stage)} | {key} | {n:,} | {bake / n * 1e9:.0f} | {raw['embreex'] / n * 1e9:.0f} "
                   f"| **{raw['embreex'] / bake:.2f}** | {raw['embree'] / n * 1e9:.0f} | {raw['embree'] / bake:.2f} |",
                   flush=True)
-    print(f"\n{a.quality}, {a.threads} thread(s), best of {a.repeat}, process CPU time; {os.cpu_count()} CPUs")
+    what = "wall time" if a.wall else "process CPU time"
+    print(f"\n{a.quality}, {a.threads} thread(s), best of {a.repeat}, {what}; {os.cpu_count()} CPUs")
     return 0
 
 
