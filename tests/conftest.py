@@ -28,3 +28,12 @@ def ctx():
         pytest.skip(f"no OpenGL 4.3 context: {e}")
     yield c
     c.release()
+
+
+def splitmix64(seed, i):
+    """Output i of SplitMix64 (Steele et al. 2014) in plain Python integers: the reference."""
+    M = (1 << 64) - 1
+    z = (int(seed) + (int(i) + 1) * 0x9E3779B97F4A7C15) & M
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & M
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & M
+    return ((z ^ (z >> 31)) >> 11) * 2.0 ** -53

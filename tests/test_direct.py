@@ -8,6 +8,7 @@ absolute floor for zero-variance cases).
 import numpy as np
 import pytest
 
+from conftest import splitmix64
 from uberbake.bake.direct import direct_light, sh_basis, sky_radiance, shaping_factor
 from uberbake.raytrace import RayTracer
 from uberbake.scene import Light
@@ -583,6 +584,24 @@ REF_SAMPLERS = {"rect": _sample_rect, "disk": _sample_disk, "sphere": _sample_sp
                 "cylinder": _sample_cylinder, "distant": _sample_distant}
 
 
+def _ref_uniforms(sel, k, rng):
+    """The uniforms direct_light gives receivers sel with k samples of one light: a stream
+    root per light, then stratified_2d's grid jittered by SplitMix64 (in plain Python
+    integers, ``conftest.splitmix64``), or Latin-hypercube strata drawn from rng."""
+    root = int(D._light_root(rng))
+    shape = sampling._grid_shape(k)
+    if shape is None:
+        return sampling.stratified_2d(sel.size, k, rng)
+    ga, gb = shape
+    u = np.empty((sel.size, k, 2))
+    for r, g in enumerate(sel):
+        for s in range(k):
+            c = (int(g) * k + s) * 2
+            u[r, s, 0] = min((s // gb + splitmix64(root, c)) / ga, sampling.ONE_MINUS_EPS)
+            u[r, s, 1] = min((s % gb + splitmix64(root, c + 1)) / gb, sampling.ONE_MINUS_EPS)
+    return u
+
+
 def reference_direct(lights, tracer, pts, nrm, k, rng, sh_order=1):
     """E, sh, E_var, rays of direct_light by the numpy reference samplers and dense sums."""
     n = pts.shape[0]
@@ -595,7 +614,7 @@ def reference_direct(lights, tracer, pts, nrm, k, rng, sh_order=1):
         b = D._bound(lt)
         lit = np.ones(n, bool) if b is None else probe | (((b[0] - pts) * nrm).sum(-1) > -b[1])
         sel = np.flatnonzero(lit)
-        u = sampling.stratified_2d(sel.size, kk, rng)
+        u = _ref_uniforms(sel, kk, rng)
         p, nr, pr = pts[sel], nrm[sel], probe[sel]
         if lt.kind == "dome":
             smp = _sample_dome(lt, p, u, nr, pr)
@@ -611,8 +630,16 @@ def reference_direct(lights, tracer, pts, nrm, k, rng, sh_order=1):
         o = org[sel][ri]
         tfar = None
         if xl is not None:
-            eps = 2.0 * tracer.epsilon(xl[ri, si]) + tracer.epsilon(o)
-            tfar = np.maximum(np.linalg.norm(xl[ri, si] - o, axis=-1) - eps, 0.0)
+            # the ray stops short of the sample by the light's bound (2 epsilon of its bounding
+            # sphere's largest coordinate), epsilon(o) and |o - p|: never past the per-sample
+            # rule |x - o| - 2 epsilon(x) - epsilon(o)
+            c_b, r_b = D._bound(lt)
+            eps_l = 2.0 * float(tracer.epsilon((np.abs(c_b).max() + r_b) * np.ones((1, 3)))[0])
+            p_r = p[ri]
+            eps = eps_l + tracer.epsilon(o) + np.linalg.norm(o - p_r, axis=-1)
+            tfar = np.maximum(np.linalg.norm(xl[ri, si] - p_r, axis=-1) - eps, 0.0)
+            assert (tfar <= np.maximum(np.linalg.norm(xl[ri, si] - o, axis=-1) - 2.0 * tracer.epsilon(xl[ri, si])
+                                       - tracer.epsilon(o), 0.0) + 1e-12).all()
         vis = ~tracer.occluded(o, wi[ri, si], tfar)
         rays += ri.size
         w = np.zeros(wi.shape[:2])
@@ -687,14 +714,29 @@ def test_threads_bit_identical_and_strata_match_sampling():
     for x, y in ((a.E, b.E), (a.sh, b.sh), (a.E_var, b.E_var)):
         np.testing.assert_array_equal(x, y)
     assert a.rays == b.rays
-    # the kernels' grid uniforms are sampling.stratified_2d's, bit for bit (same draws)
-    for k in (1, 4, 6, 16, 7):
-        u, ga, gb = D._draw_strata(50, k, np.random.default_rng(3))
-        if ga:
-            v = np.empty_like(u)
-            K.strata_u(u, ga, gb, v)
-            u = v
-        np.testing.assert_array_equal(u, sampling.stratified_2d(50, k, np.random.default_rng(3)))
+    # the kernels' grid uniforms: SplitMix64 jitter in stratified_2d's cells, whatever the chunk
+    root = D._light_root(np.random.default_rng(3))
+    for k in (1, 4, 6, 16):
+        ga, gb = sampling._grid_shape(k)
+        sel = np.array([0, 3, 4, 50, 51], np.int64)
+        u = np.empty((sel.size, k, 2))
+        K.strata_u(root, sel, k, ga, gb, u)
+        np.testing.assert_array_equal(u, _ref_uniforms(sel, k, _FixedRoot(root)))
+        tail = np.empty((2, k, 2))
+        K.strata_u(root, sel[3:], k, ga, gb, tail)          # a later chunk: the same numbers
+        np.testing.assert_array_equal(tail, u[3:])
+        cell = np.floor(u * [ga, gb]).astype(int)            # one sample per cell, in row order
+        np.testing.assert_array_equal(cell[..., 0] * gb + cell[..., 1], np.broadcast_to(np.arange(k), (sel.size, k)))
+
+
+class _FixedRoot:
+    """A stand-in rng whose only draw is the given root (for _ref_uniforms)."""
+
+    def __init__(self, root):
+        self.root = root
+
+    def integers(self, *a, **k):
+        return np.int64(self.root)
 
 
 def test_sincos_matches_libm():

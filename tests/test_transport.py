@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import splitmix64
 from uberbake.bake.receivers import Atlas, Texels
 from uberbake.bake.transport import (TexelLookup, build_transport, project_sh, solve_bounces)
 from uberbake.encode.sh import eval_irradiance
@@ -353,15 +354,6 @@ def test_sampler_matches_sampling_module():
     np.testing.assert_allclose(c1, (d0 * nrm[:, None]).sum(-1), atol=2e-6)
 
 
-def _splitmix64(seed, i):
-    """Output i of SplitMix64 (Steele et al. 2014) in plain Python integers: the reference."""
-    M = (1 << 64) - 1
-    z = (int(seed) + (int(i) + 1) * 0x9E3779B97F4A7C15) & M
-    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & M
-    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & M
-    return ((z ^ (z >> 31)) >> 11) * 2.0 ** -53
-
-
 def test_gather_kernel_matches_sampling_module():
     # the compiled ray generator: SplitMix64 uniforms jittered on stratified_2d's grid, mapped by
     # the mixture of sampling.mixture_hemisphere, weights cos/pdf/N and Y/pdf/N; the given-uniform
@@ -370,15 +362,15 @@ def test_gather_kernel_matches_sampling_module():
     from uberbake.encode.sh import sh_basis
     from uberbake.sampling import mixture_hemisphere, to_world
     n, k, root, first = 12, 64, 123456789, 1000
-    assert [uniform(np.uint64(root), c) for c in (0, 1, 77)] == [_splitmix64(root, c) for c in (0, 1, 77)]
+    assert [uniform(np.uint64(root), c) for c in (0, 1, 77)] == [splitmix64(root, c) for c in (0, 1, 77)]
     nrm = np.random.default_rng(0).normal(size=(n, 3))
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     j = np.arange(k)
     u = np.empty((n, k, 2))
     for i in range(n):
         c = ((first + i) * k + j) * 2
-        u[i, :, 0] = (j // 8 + np.array([_splitmix64(root, x) for x in c])) / 8
-        u[i, :, 1] = (j % 8 + np.array([_splitmix64(root, x + 1) for x in c])) / 8
+        u[i, :, 0] = (j // 8 + np.array([splitmix64(root, x) for x in c])) / 8
+        u[i, :, 1] = (j % 8 + np.array([splitmix64(root, x + 1) for x in c])) / 8
     loc, pdf = mixture_hemisphere(u, 0.75)
     want = to_world(loc, nrm[:, None, :])
     outs = []

@@ -19,8 +19,11 @@ Rules for a kernel:
   and does not depend on the thread count or chunking.
 * Arguments are numpy arrays and scalars with the dtypes the docstring states;
   the Python wrapper next to the kernel converts and allocates the outputs.
-* Random numbers are drawn by numpy generators in the caller (the streams stay
-  those of the numpy code); kernels only transform them.
+* Random numbers: a kernel computes its jitter itself with ``uniform(root, counter)``
+  (SplitMix64, counter-based: a uniform depends only on the stream's root and on which
+  receiver, sample and dimension it is for), so the chunking and the thread count never
+  change it and no thread waits for a caller to draw. The caller draws only the roots, and
+  the Latin-hypercube strata (shuffled per receiver) that a counter cannot express cheaply.
 
 ``numba`` is imported only by modules that hold kernels (the bake), not by
 ``import uberbake``, so ``uberbake inspect`` does not pay its import (~0.3 s).
@@ -132,3 +135,25 @@ def sincos(x):
     s_sign = 1.0 - 2.0 * (iq >> 1)
     c_sign = 1.0 - 2.0 * ((iq + 1) >> 1 & 1)
     return s_ * s_sign, c_ * c_sign
+
+
+# -- counter-based uniforms ---------------------------------------------------------
+# (SplitMix64's constants; prefixed: _S11 above is a sine coefficient)
+_SM_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_SM_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_SM_M2 = np.uint64(0x94D049BB133111EB)
+_SM_30, _SM_27, _SM_31, _SM_11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_SM_UNIT = 2.0 ** -53
+
+
+@kernel
+def uniform(root, counter):
+    """A float64 uniform in [0, 1): output ``counter`` of SplitMix64 seeded with ``root``
+    (Steele et al. 2014; the mix of ``root + (counter + 1) * golden``), so any uniform of a
+    stream is computed on its own and the chunking of receivers never changes it (the gather
+    rays' and the shadow rays' jitter: ``gather_kernels``, ``direct_kernels``)."""
+    z = np.uint64(root) + (np.uint64(counter) + np.uint64(1)) * _SM_GOLDEN
+    z = (z ^ (z >> _SM_30)) * _SM_M1
+    z = (z ^ (z >> _SM_27)) * _SM_M2
+    z = z ^ (z >> _SM_31)
+    return np.float64(z >> _SM_11) * _SM_UNIT

@@ -39,6 +39,14 @@ from uberbake.sampling import _grid_shape
 # Shadow rays per occluded() call (receivers are chunked to stay below this; chunks this
 # size keep the temporaries near the caches and give the threads enough jobs to overlap).
 CHUNK_RAYS = 1 << 16
+# Each light's receivers are split into at least this many chunks (of at least _MIN_CHUNK_RAYS
+# rays): most calls are one light over a few thousand receivers (a light set's, a probe
+# set's), and a call of one or two chunks left every thread but one idle (level.usda's shadow
+# kernel ran 1.2x faster on two threads than on one; docs/bake-benchmark.md). The split
+# depends on the receivers and k only, never on the thread count, so results stay the same
+# for any count.
+_MIN_CHUNKS = 8
+_MIN_CHUNK_RAYS = 1 << 12
 # Rect solid angles below this fall back to area sampling (spherical rectangle
 # sampling loses digits in sum(angles) - 2 pi; area sampling is near-ideal there).
 _MIN_SPHERICAL_RECT = 1e-4
@@ -413,8 +421,10 @@ def _light_params(light) -> np.ndarray | None:
 
 def _light_prep(light, tr):
     """What one light's chunks need, computed once per light in the calling thread:
-    (emit kernel or None for a textured dome, params, shaping, has_tfar, ulp, floor, do_var),
-    or None where the light emits nothing."""
+    (emit kernel or None for a textured dome, params, shaping, has_tfar, ulp, floor,
+    eps_light, do_var), or None where the light emits nothing. eps_light = 2 epsilon of the
+    largest coordinate on the light's bounding sphere: a bound on the light's share of the
+    per-sample ray shortening (``direct_kernels._eps_receiver``)."""
     from uberbake.bake import direct_kernels as K
 
     if light.kind == "dome" and light.texture:
@@ -426,7 +436,9 @@ def _light_prep(light, tr):
         emit = getattr(K, "emit_" + light.kind)
     has_tfar = light.kind not in ("distant", "dome")
     ulp, floor = tr.epsilon_params()      # RayTracer.epsilon, evaluated in the kernel
-    return emit, lp, _shaping_params(light), has_tfar, ulp, floor, not _is_delta(light)
+    bound = _bound(light)
+    eps_light = 0.0 if bound is None else 2.0 * max(ulp * (float(np.abs(bound[0]).max()) + bound[1]), floor)
+    return emit, lp, _shaping_params(light), has_tfar, ulp, floor, eps_light, not _is_delta(light)
 
 
 @lru_cache(maxsize=64)
@@ -439,14 +451,20 @@ def _plan(k: int):
 
 
 def _draw_strata(n: int, k: int, rng: np.random.Generator):
-    """``sampling.stratified_2d(n, k, rng)``, its random draws in the same order, as
-    (u (n, k, 2) float64, ga, gb): for a ga x gb grid, u is the raw jitter and the emit
-    kernels form the cell uniforms themselves (the same arithmetic, one pass less);
-    ga = gb = 0 when u holds the uniforms (Latin hypercube)."""
+    """The uniforms a chunk of n receivers with k samples needs from the caller:
+    (u, ga, gb). With a ga x gb grid (``sampling._grid_shape(k)``) nothing is drawn: the emit
+    kernels compute their jitter from the light's root (``direct_kernels._uv``) and u is
+    (0, k, 2). Otherwise u is ``sampling.stratified_2d(n, k, rng)`` (Latin hypercube) and
+    ga = gb = 0."""
     shape = _grid_shape(k)
     if n == 0 or k == 0 or shape is None:
         return sampling.stratified_2d(n, k, rng), 0, 0
-    return rng.random((n, k, 2)), shape[0], shape[1]
+    return np.empty((0, k, 2)), shape[0], shape[1]
+
+
+def _light_root(rng: np.random.Generator) -> np.uint64:
+    """A light's stream root for the kernels' counter-based jitter (one draw per light)."""
+    return np.uint64(rng.integers(0, 2**63 - 1, dtype=np.int64))
 
 
 _TLS = threading.local()
@@ -497,8 +515,8 @@ def _sample_textured_dome(light, p, u, normals, probe):
 def _shadow_chunk(points, normals, probe, origins, sh_order, job):
     """Shadow rays of one receiver chunk of one light (a ``direct_light`` job).
 
-    job : (light, tracer, sel (m,) receiver indices, (u, ga, gb) from ``_draw_strata``,
-    done, prep from ``_light_prep``). Returns (sel, acc (m, 1 + nc, 3) [E, SH...] sums,
+    job : (light, tracer, sel (m,) receiver indices, (u, root, ga, gb): ``_draw_strata``'s
+    uniforms and the light's stream root, done, prep from ``_light_prep``). Returns (sel, acc (m, 1 + nc, 3) [E, SH...] sums,
     E_var part (m, 3) or None, rays, done).
     """
     from uberbake.bake import direct_kernels as K
@@ -506,19 +524,19 @@ def _shadow_chunk(points, normals, probe, origins, sh_order, job):
     light, tr, sel, strata, done, prep = job
     if light is None:
         return None, None, None, 0, done
-    u, ga, gb = strata
-    emit, lp, shp, has_tfar, ulp, floor, do_var = prep
-    m, k = u.shape[:2]
+    u, root, ga, gb = strata
+    emit, lp, shp, has_tfar, ulp, floor, eps_light, do_var = prep
+    m, k = sel.shape[0], u.shape[1]
     bufs = _buffers(m * k)
     if emit is not None:
-        c = emit(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor, *bufs)
+        c = emit(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light, *bufs)
     else:
         if ga:
-            jitter, u = u, np.empty_like(u)
-            K.strata_u(jitter, ga, gb, u)
+            u = np.empty((m, k, 2))
+            K.strata_u(root, sel, k, ga, gb, u)
         wi, L, pdf, valid = _sample_textured_dome(light, points[sel], u, normals[sel], probe[sel])
         c = K.emit_given(normals, probe, origins, sel, np.ascontiguousarray(wi), np.ascontiguousarray(L),
-                         pdf, valid, ulp, floor, *bufs)
+                         pdf, valid, *bufs)
     if c == 0:
         return None, None, None, 0, None
     o32, d32, t32, ri, si, wi_, lw, cosp = bufs
@@ -584,7 +602,8 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
     from uberbake.bake import direct_kernels as K
 
     def jobs():
-        """(light, tracer, sel, u, done, prep) per receiver chunk, in order: the rng is drawn here only."""
+        """(light, tracer, sel, (u, root, ga, gb), done, prep) per receiver chunk, in order:
+        the rng is drawn here only (one root per light, and Latin-hypercube strata)."""
         for done, li in enumerate(ids):
             light = lights[li]
             if light.kind == "dome" and not include_dome:
@@ -602,15 +621,16 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
                 c, rb = bound
                 K.cull_bound(points, normals, probe, np.asarray(c, np.float64), float(rb), lit)
             k = 1 if _is_delta(light) else k_req
-            step = max(1, int(chunk_rays) // k)
+            root = _light_root(rng)
+            step = max(1, min(int(chunk_rays), max(_MIN_CHUNK_RAYS, -(-n * k // _MIN_CHUNKS))) // k)
             for s in range(0, n, step):
                 e = min(n, s + step)
                 sel = np.flatnonzero(lit[s:e]) + s
                 if sel.size == 0:
                     continue
-                u = _draw_strata(sel.size, k, rng)         # drawn even if prep is None
+                u, ga, gb = _draw_strata(sel.size, k, rng)         # drawn even if prep is None
                 if prep is not None:
-                    yield light, tr, sel, u, None, prep
+                    yield light, tr, sel, (u, root, ga, gb), None, prep
             yield None, None, None, None, done + 1, None   # end of this light: progress
 
     # chunks run on ray_threads() threads (one chunk's sampling overlaps another's shadow

@@ -14,17 +14,22 @@ One receiver chunk of one light is two compiled passes around one Embree call:
    block contrasts of ``error.contrast_plan``).
 
 The arithmetic is that of the numpy samplers it replaced (tests/test_direct.py keeps
-them as the reference), so results agree to rounding. Uniforms come from the caller
-(``sampling.stratified_2d`` in ``direct_light``'s calling thread); these kernels only
-transform them, so results do not depend on the thread count.
+them as the reference), so results agree to rounding. The samples of a receiver sit on
+``sampling.stratified_2d``'s grid; the kernels compute the jitter themselves
+(``jit.uniform``: SplitMix64 of the light's stream root, counted by receiver, sample and
+dimension; ``_uv``), so results depend neither on the chunking nor on the thread count, and
+no thread waits for random numbers drawn in the caller. Sample counts with no near-square
+grid use Latin-hypercube uniforms the caller draws.
 
 Common arguments (``n`` receivers of the call, ``m`` of the chunk, ``k`` samples):
 points, normals, origins (n, 3) float64; probe (n,) bool; sel (m,) int64 receiver
-indices; u (m, k, 2) float64 uniforms; lp (float64) the shape's parameters (layout
+indices; u (m, k, 2) float64 uniforms when ga = 0, else (0, k, 2) (only its k is read);
+root uint64 the light's stream; ga, gb the grid (0, 0: u holds the uniforms); lp (float64) the shape's parameters (layout
 in ``direct._light_params``); shp (14,) float64 the radiance and shaping
 ``[Le0, Le1, Le2, cone?, cutoff, start, focus?, focus, tint0, tint1, tint2, ax0, ax1,
 ax2]`` (``direct._shaping_params``; ax = the light's emission axis); ulp, floor: ``RayTracer.epsilon(p) = max(ulp |p|_inf,
-floor)``. Outputs (at least m k rows): o32, d32 (N, 3) float32, t32 (N,) float32,
+floor)``; eps_light: the light's share of how far short of a sample a shadow ray stops
+(``_eps_receiver``; 0 for distant and dome lights, whose rays are unbounded). Outputs (at least m k rows): o32, d32 (N, 3) float32, t32 (N,) float32,
 ri (N,) int32 chunk receiver, si (N,) int32 sample, wi (N, 3) float64, lw (N, 3)
 float64 radiance / (pdf k), cosp (N,) float64 max(cos, 0) (0 for probes). Each emit
 kernel returns the number of rays written.
@@ -35,7 +40,7 @@ import math
 
 import numpy as np
 
-from uberbake.jit import kernel, sincos
+from uberbake.jit import kernel, sincos, uniform
 
 _PI = math.pi
 _INV_2PI = 0.5 / math.pi
@@ -87,9 +92,11 @@ def _radiance(shp, w0, w1, w2):
 
 
 @kernel
-def _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, has_x, x0, x1, x2,
-          ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp):
-    """Write sample (r, s) as ray c if it is active; return the next free row."""
+def _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, has_x, dist, eps_r,
+          ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp):
+    """Write sample (r, s) as ray c if it is active; return the next free row. has_x: the
+    sample is a point at distance dist from the receiver and the ray stops eps_r short of it
+    (``_eps_receiver``); else the ray is unbounded."""
     cos = w0 * nx + w1 * ny + w2 * nz
     if not pdf > 0.0:
         return c
@@ -107,20 +114,8 @@ def _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, has_x, x0, x1, x2,
     d32[c, 1] = w1
     d32[c, 2] = w2
     if has_x:
-        ax = max(max(abs(x0), abs(x1)), abs(x2))
-        ao = max(max(abs(ox), abs(oy)), abs(oz))
-        ex = ulp * ax
-        if not ex >= floor:
-            ex = floor
-        eo = ulp * ao
-        if not eo >= floor:
-            eo = floor
-        eps = 2.0 * ex + eo
-        dx, dy, dz = x0 - ox, x1 - oy, x2 - oz
-        tf = math.sqrt(dx * dx + dy * dy + dz * dz) - eps
-        if tf < 0.0:
-            tf = 0.0
-        t32[c] = tf
+        tf = dist - eps_r
+        t32[c] = tf if tf > 0.0 else 0.0
     else:
         t32[c] = _TFAR_INF
     ri[c] = r
@@ -134,6 +129,21 @@ def _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, has_x, x0, x1, x2,
     lw[c, 2] = L2 * wgt
     cosp[c] = 0.0 if pr else (cos if cos > 0.0 else 0.0)
     return c + 1
+
+
+@kernel
+def _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light):
+    """How far short of a light sample a shadow ray from origin o (receiver p moved off its
+    surface) stops: the light's share eps_light (2 ``RayTracer.epsilon`` of the largest
+    coordinate of the light's bounding sphere), the origin's ``epsilon(o)``, and |o - p|, so
+    that ``|x - p| - eps_r <= |x - o| - (2 epsilon(x) + epsilon(o))`` for every sample x:
+    the ray ends where the per-sample rule would end it, or a hair sooner, and the kernels
+    save a square root and the magnitudes per sample."""
+    eo = ulp * max(max(abs(ox), abs(oy)), abs(oz))
+    if not eo >= floor:
+        eo = floor
+    d0, d1, d2 = ox - px, oy - py, oz - pz
+    return eps_light + eo + math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
 
 
 @kernel
@@ -247,14 +257,17 @@ def _srect_point(px, py, pz, lp, st, u0, u1):
 
 
 @kernel
-def _uv(u, r, s, ga, gb, ix, iy):
-    """Uniforms of sample (r, s): u[r, s] itself (ga = 0), or ``sampling.stratified_2d``'s
-    jittered ga x gb grid cell (ix, iy) = (s // gb, s % gb) from the jitter u[r, s] (same
-    arithmetic). The caller steps (ix, iy) with ``_next_cell`` (no integer division)."""
+def _uv(u, root, g, k, r, s, ga, gb, ix, iy):
+    """Uniforms of sample s of receiver g (row r of the chunk): with a ga x gb grid
+    (``sampling.stratified_2d``'s cells, (ix, iy) = (s // gb, s % gb)) the jitter in cell
+    (ix, iy) is ``uniform(root, (g k + s) 2 + d)`` for dimension d, computed here; with
+    ga = 0, u[r, s] itself (Latin hypercube, drawn by the caller). The caller steps (ix, iy)
+    with ``_next_cell`` (no integer division)."""
     if ga == 0:
         return u[r, s, 0], u[r, s, 1]
-    u0 = (ix + u[r, s, 0]) / ga
-    u1 = (iy + u[r, s, 1]) / gb
+    c = (g * k + s) * 2
+    u0 = (ix + uniform(root, c)) / ga
+    u1 = (iy + uniform(root, c + 1)) / gb
     return min(u0, _ONE_MINUS_EPS), min(u1, _ONE_MINUS_EPS)
 
 
@@ -267,20 +280,21 @@ def _next_cell(ix, iy, gb):
 
 
 @kernel
-def strata_u(jitter, ga, gb, out):
-    """out (m, k, 2) float64: the uniforms ``_uv`` reads from jitter (m, k, 2), ga x gb grid."""
-    for r in range(jitter.shape[0]):
-        for s in range(jitter.shape[1]):
-            out[r, s, 0], out[r, s, 1] = _uv(jitter, r, s, ga, gb, s // gb, s % gb)
+def strata_u(root, sel, k, ga, gb, out):
+    """out (m, k, 2) float64: the grid uniforms ``_uv`` gives receivers sel (m,) with k
+    samples on a ga x gb grid (for samplers outside these kernels: textured domes)."""
+    for r in range(sel.shape[0]):
+        for s in range(k):
+            out[r, s, 0], out[r, s, 1] = _uv(out, root, sel[r], k, r, s, ga, gb, s // gb, s % gb)
 
 
 # -- emit kernels ----------------------------------------------------------------------------
 @kernel
-def emit_rect(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+def emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
               o32, d32, t32, ri, si, wi, lw, cosp):
     """Rect light. lp: [s(3), rx(3), ry(3), rz(3), |ex|, |ey|, ex(3), ey(3), n_emit(3), o(3),
     1/area, ortho, min_omega] (29)."""
-    m, k = u.shape[0], u.shape[1]
+    m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     c = 0
     for r in range(m):
@@ -291,6 +305,7 @@ def emit_rect(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, flo
         ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
+        eps_r = _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light)
         spherical = False
         st = _srect_setup(px, py, pz, lp)
         if lp[27] != 0.0:
@@ -298,7 +313,7 @@ def emit_rect(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, flo
         pdf_s = 1.0 / st[10] if st[10] > 0.0 else 0.0
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             if spherical:
                 x0, x1, x2 = _srect_point(px, py, pz, lp, st, u0, u1)
@@ -323,16 +338,16 @@ def emit_rect(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, flo
                 L0, L1, L2 = _radiance(shp, w0, w1, w2)
             else:
                 L0, L1, L2 = shp[0], shp[1], shp[2]
-            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, x0, x1, x2,
-                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, dd, eps_r,
+                      ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
 
 @kernel
-def emit_disk(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+def emit_disk(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
               o32, d32, t32, ri, si, wi, lw, cosp):
     """Disk light. lp: [o(3), m3[0] (3), m3[1] (3), n_emit(3), 1/area, radius] (14)."""
-    m, k = u.shape[0], u.shape[1]
+    m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     c = 0
     for r in range(m):
@@ -343,9 +358,10 @@ def emit_disk(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, flo
         ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
+        eps_r = _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light)
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             a = 2.0 * u0 - 1.0                  # concentric map (Shirley-Chiu)
             b = 2.0 * u1 - 1.0
@@ -368,16 +384,16 @@ def emit_disk(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, flo
                 L0, L1, L2 = _radiance(shp, w0, w1, w2)
             else:
                 L0, L1, L2 = shp[0], shp[1], shp[2]
-            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, x0, x1, x2,
-                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, dd, eps_r,
+                      ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
 
 @kernel
-def emit_sphere(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+def emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
                 o32, d32, t32, ri, si, wi, lw, cosp):
     """Sphere light, uniform cone of the subtended solid angle. lp: [c(3), R] (4)."""
-    m, k = u.shape[0], u.shape[1]
+    m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     R = lp[3]
     c = 0
@@ -400,9 +416,10 @@ def emit_sphere(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, f
         ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
+        eps_r = _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light)
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             tt = u0 * omc
             cos_t = 1.0 - tt
@@ -423,14 +440,13 @@ def emit_sphere(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, f
                 L0, L1, L2 = _radiance(shp, w0, w1, w2)
             else:
                 L0, L1, L2 = shp[0], shp[1], shp[2]
-            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True,
-                      px + w0 * dist, py + w1 * dist, pz + w2 * dist,
-                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, dist, eps_r,
+                      ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
 
 @kernel
-def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+def emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
                   o32, d32, t32, ri, si, wi, lw, cosp):
     """Cylinder light (area sampled over the part of the side that faces the receiver).
     lp: [o(3), m3 rows (9), a1(3), a2(3), a1.a1, a1.a2, a2.a2, c02.c02, c02.c01, c01.c01, r,
@@ -445,7 +461,7 @@ def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp,
     light (half of them, before) and lowers the variance; receivers with D <= r (inside the
     tube's cross-section) see no emitting point.
     """
-    m, k = u.shape[0], u.shape[1]
+    m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     r_, ln, jac0 = lp[24], lp[25], lp[26]
     c = 0
@@ -455,6 +471,7 @@ def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp,
         ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
+        eps_r = _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light)
         e0, e1, e2 = px - lp[0], py - lp[1], pz - lp[2]
         q1 = e0 * lp[12] + e1 * lp[13] + e2 * lp[14]         # local coordinates across the axis
         q2 = e0 * lp[15] + e1 * lp[16] + e2 * lp[17]
@@ -466,7 +483,7 @@ def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp,
         arc_jac0 = jac0 * (half / _PI)                   # 2 pi r ln over the arc's share of 2 pi
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             xl = (u0 - 0.5) * ln
             phi = phi0 + half * (2.0 * u1 - 1.0)
@@ -497,17 +514,17 @@ def emit_cylinder(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp,
                 L0, L1, L2 = _radiance(shp, w0, w1, w2)
             else:
                 L0, L1, L2 = shp[0], shp[1], shp[2]
-            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, x0, x1, x2,
-                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, dist, eps_r,
+                      ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
 
 @kernel
-def emit_distant(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+def emit_distant(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
                  o32, d32, t32, ri, si, wi, lw, cosp):
     """Distant light: uniform cone around the unit axis toward the light (a delta when
     1 - cos = 0: the axis, pdf 1). lp: [axis(3), 1 - cos(half angle)] (4)."""
-    m, k = u.shape[0], u.shape[1]
+    m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     a0, a1, a2, omc = lp[0], lp[1], lp[2], lp[3]
     (t0, t1, t2), (b0, b1, b2) = _frame(a0, a1, a2)
@@ -522,7 +539,7 @@ def emit_distant(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, 
         pr = probe[g]
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             if delta:
                 w0, w1, w2 = a0, a1, a2
@@ -540,17 +557,17 @@ def emit_distant(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, 
                 L0, L1, L2 = _radiance(shp, w0, w1, w2)
             else:
                 L0, L1, L2 = shp[0], shp[1], shp[2]
-            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, False, 0.0, 0.0, 0.0,
-                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, False, 0.0, 0.0,
+                      ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
 
 @kernel
-def emit_dome(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, floor,
+def emit_dome(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
               o32, d32, t32, ri, si, wi, lw, cosp):
     """Constant dome: the defensive cosine / uniform hemisphere mixture around the normal
     (``sampling.mixture_hemisphere``), the uniform sphere for probes. lp: [cosine fraction]."""
-    m, k = u.shape[0], u.shape[1]
+    m, k = sel.shape[0], u.shape[1]
     f = min(max(lp[0], 0.0), 1.0)
     c = 0
     for r in range(m):
@@ -562,7 +579,7 @@ def emit_dome(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, flo
         (t0, t1, t2), (b0, b1, b2) = _frame(ax, ay, az)
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, r, s, ga, gb, ix, iy)
+            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             phi = 2.0 * _PI * u1
             if pr:
@@ -587,13 +604,13 @@ def emit_dome(points, normals, probe, origins, sel, u, ga, gb, lp, shp, ulp, flo
             else:
                 cw = w0 * ax + w1 * ay + w2 * az
                 pdf = f * cw * _INV_PI + (1.0 - f) * _INV_2PI if cw > 0.0 else 0.0
-            c = _push(c, r, s, w0, w1, w2, pdf, shp[0], shp[1], shp[2], False, False, 0.0, 0.0, 0.0,
-                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+            c = _push(c, r, s, w0, w1, w2, pdf, shp[0], shp[1], shp[2], False, False, 0.0, 0.0,
+                      ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
 
 @kernel
-def emit_given(normals, probe, origins, sel, w_in, L_in, pdf_in, valid_in, ulp, floor,
+def emit_given(normals, probe, origins, sel, w_in, L_in, pdf_in, valid_in,
                o32, d32, t32, ri, si, wi, lw, cosp):
     """Samples computed elsewhere (textured domes: numpy importance sampling), infinitely far:
     w_in (m, k, 3) unit dirs, L_in (m, k, 3) radiance, pdf_in (m, k), valid_in (m, k) bool."""
@@ -608,8 +625,8 @@ def emit_given(normals, probe, origins, sel, w_in, L_in, pdf_in, valid_in, ulp, 
             if not valid_in[r, s]:
                 continue
             c = _push(c, r, s, w_in[r, s, 0], w_in[r, s, 1], w_in[r, s, 2], pdf_in[r, s],
-                      L_in[r, s, 0], L_in[r, s, 1], L_in[r, s, 2], True, False, 0.0, 0.0, 0.0,
-                      ox, oy, oz, nx, ny, nz, pr, k, ulp, floor, o32, d32, t32, ri, si, wi, lw, cosp)
+                      L_in[r, s, 0], L_in[r, s, 1], L_in[r, s, 2], True, False, 0.0, 0.0,
+                      ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
 from uberbake.embree import intersect_rays
-from uberbake.jit import kernel, sincos
+from uberbake.jit import kernel, sincos, uniform
 
 __all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms"]
 
@@ -27,25 +27,6 @@ _FAR = np.float32(np.finfo(np.float32).max / 4)
 _C00, _C1 = np.float32(Y00), np.float32(Y1)
 _C2XY, _C20, _C22 = np.float32(Y2_XY), np.float32(Y20), np.float32(Y22)
 _ONE_MINUS = np.nextafter(1.0, 0.0)
-
-
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_M1 = np.uint64(0xBF58476D1CE4E5B9)
-_M2 = np.uint64(0x94D049BB133111EB)
-_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
-_TO_UNIT = 2.0 ** -53
-
-
-@kernel
-def uniform(root, counter):
-    """A float64 uniform in [0, 1): output ``counter`` of SplitMix64 seeded with ``root``
-    (Steele et al. 2014; the mix of ``root + (counter + 1) * golden``), so any uniform of a
-    stream is computed on its own and the chunking of receivers never changes it."""
-    z = np.uint64(root) + (np.uint64(counter) + np.uint64(1)) * _GOLDEN
-    z = (z ^ (z >> _S30)) * _M1
-    z = (z ^ (z >> _S27)) * _M2
-    z = z ^ (z >> _S31)
-    return np.float64(z >> _S11) * _TO_UNIT
 
 
 @kernel
