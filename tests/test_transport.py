@@ -210,6 +210,12 @@ def test_open_box_sky_view_factor():
     assert tr.E.shape == (3, texels.n)
     assert 0.0 < tr.hit_fraction < 1.0
     assert np.all(tr.emission_E == 0)
+    # an untextured sky (direct.ConstantSky) skips the per-ray call: the same bits
+    from uberbake.bake.direct import ConstantSky
+    tc = build_transport(tracer, scene, atlas, texels, pts, nrm, nrm, n_rays=N, rng=np.random.default_rng(3),
+                         sky=ConstantSky(sky_rgb))
+    for a_, b_ in ((tc.sky_E, tr.sky_E), (tc.sky_SH, tr.sky_SH), (tc.sky_contrast, tr.sky_contrast)):
+        np.testing.assert_array_equal(a_, b_)
 
 
 # -- bookkeeping rules ---------------------------------------------------------------------------
@@ -413,6 +419,13 @@ def test_dense_terms_kernel_matches_numpy(k):
     np.testing.assert_allclose(out, np.matmul(w.astype(np.float64), Lf), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(con, strata_contrasts(Lf * (k * w[:, 0].astype(np.float64))[..., None], k),
                                rtol=1e-5, atol=1e-5)
+    # one row of L (a constant sky) reads as that row for every ray
+    out1, con1 = np.zeros_like(out), np.zeros_like(con)
+    dense_terms(w, rays, L[:1].copy(), blocks, signs, out1, con1)
+    out2, con2 = np.zeros_like(out), np.zeros_like(con)
+    dense_terms(w, rays, np.ascontiguousarray(np.broadcast_to(L[:1], L.shape)), blocks, signs, out2, con2)
+    np.testing.assert_array_equal(out1, out2)
+    np.testing.assert_array_equal(con1, con2)
 
 
 def test_apply_matches_materialised_matrices(furnace):

@@ -249,6 +249,29 @@ def sky_radiance(lights: Sequence, dirs: np.ndarray, *, light_ids: Sequence[int]
     return out
 
 
+class ConstantSky:
+    """An untextured sky: the same radiance along every escaping direction. Called like any
+    sky (``sky(dirs) -> (m, 3)``); ``radiance`` (3,) lets a kernel skip the per-ray call."""
+
+    def __init__(self, radiance):
+        self.radiance = np.asarray(radiance, np.float64).reshape(3)
+
+    def __call__(self, dirs):
+        return np.broadcast_to(self.radiance, np.shape(dirs)[:-1] + (3,)).copy()
+
+
+def sky_source(domes: Sequence):
+    """The ``sky`` of escaping rays (``transport.build_transport``, probes, doors) for these
+    dome lights: None (no dome), a ``ConstantSky`` of their summed radiance when none is
+    textured, else ``dirs -> sky_radiance(domes, dirs)``."""
+    domes = [d for d in domes if d.kind == "dome"]
+    if not domes:
+        return None
+    if not any(d.texture for d in domes):
+        return ConstantSky(np.sum([np.broadcast_to(_light_radiance(d), (3,)) for d in domes], axis=0))
+    return lambda dirs: sky_radiance(domes, dirs)
+
+
 def _linked(light, receiver_mesh: np.ndarray) -> np.ndarray:
     """(n,) bool: receivers this light illuminates (light_link; -1 = always)."""
     rm = np.asarray(receiver_mesh, dtype=np.int64)

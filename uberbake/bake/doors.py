@@ -1205,7 +1205,7 @@ def prepare_base(scene, settings, *, rng: np.random.Generator | None = None, pro
     door can be baked without the full pipeline; the pipeline should build a
     DoorBase from its own pieces instead.
     """
-    from uberbake.bake.direct import direct_light, sky_radiance
+    from uberbake.bake.direct import direct_light, sky_source
     from uberbake.bake.pipeline import _shadow_tracers
     from uberbake.bake.texels import rasterize_texels
     from uberbake.bake.transport import build_transport
@@ -1226,7 +1226,7 @@ def prepare_base(scene, settings, *, rng: np.random.Generator | None = None, pro
         if ls.dynamic:
             dyn.update(ls.lights)
     domes = [l for i, l in enumerate(scene.lights) if l.kind == "dome" and i not in dyn]
-    sky = (lambda d: sky_radiance(domes, d)) if domes else None
+    sky = sky_source(domes)
     transport = build_transport(tracer, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
                                 n_rays=settings.gather_samples, rng=g_rng, sky=sky, sh_order=settings.sh_order,
                                 progress=progress)

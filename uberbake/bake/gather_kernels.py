@@ -251,7 +251,7 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
 
     w : (n, C, k) float32 per-ray operator weights (``gather_rays``); rays : (m,) int64 flat
     ray indices (receiver * k + ray) that carry radiance, ascending; L : (m, 3) float32 their
-    radiance. blocks : (n_blocks, g) int64 and signs (g,) float64 from
+    radiance, or (1, 3): the same radiance for all of them (an untextured sky). blocks : (n_blocks, g) int64 and signs (g,) float64 from
     ``error.contrast_plan(k)``. Adds ``sum_j w[i, c, j] L_j`` to out (n, C, 3) float64 and the
     block contrasts of ``k w[i, 0, j] L_j`` (the per-ray irradiance estimates) to con
     (n, n_blocks, 3) float32 (skipped when con has no blocks).
@@ -259,28 +259,41 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
     n, C, k = w.shape
     nb = con.shape[1]
     g = blocks.shape[1] if nb else 0
-    x = np.zeros((k, 3), np.float64)
+    x = np.zeros((k, 3), np.float64)        # the receiver's per-ray estimates (0 elsewhere)
+    loc = np.zeros((C, 3), np.float64)      # its sums, added to out once
     r = 0
     m = rays.shape[0]
+    one = L.shape[0] == 1 and m != 1
     while r < m:
         i = rays[r] // k
         base = i * k
         end = base + k
-        x[:] = 0.0
+        r0 = r
         while r < m and rays[r] < end:
             j = rays[r] - base
-            for ch in range(3):
-                Lv = np.float64(L[r, ch])
-                for c in range(C):
-                    out[i, c, ch] += np.float64(w[i, c, j]) * Lv
-                x[j, ch] = np.float64(w[i, 0, j]) * k * Lv
+            lr = 0 if one else r
+            L0, L1, L2 = np.float64(L[lr, 0]), np.float64(L[lr, 1]), np.float64(L[lr, 2])
+            for c in range(C):
+                wc = np.float64(w[i, c, j])
+                loc[c, 0] += wc * L0
+                loc[c, 1] += wc * L1
+                loc[c, 2] += wc * L2
+            wk = np.float64(w[i, 0, j]) * k
+            x[j, 0], x[j, 1], x[j, 2] = wk * L0, wk * L1, wk * L2
             r += 1
+        for c in range(C):
+            for ch in range(3):
+                out[i, c, ch] += loc[c, ch]
+                loc[c, ch] = 0.0
         for b in range(nb):
             for ch in range(3):
                 s = 0.0
                 for t in range(g):
                     s += signs[t] * x[blocks[b, t], ch]
                 con[i, b, ch] += np.float32(s)
+        for q in range(r0, r):                # clear what this receiver set
+            j = rays[q] - base
+            x[j, 0], x[j, 1], x[j, 2] = 0.0, 0.0, 0.0
 
 
 @kernel

@@ -116,7 +116,7 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     incident-radiance SH, pages (LightmapPages), rays_traced, bounces_done,
     per_bounce_energy, stats.
     """
-    from uberbake.bake.direct import sky_radiance
+    from uberbake.bake.direct import sky_source
     from uberbake.bake.texels import rasterize_texels
     from uberbake.bake.transport import build_transport, project_sh, solve_bounces
     from uberbake.bake.unwrap import build_atlas, estimate_texels
@@ -205,7 +205,7 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
     baked = [i for i in base_ids if scene.lights[i].kind != "dome" and scene.lights[i].direct == "baked"]
     runtime = [i for i in base_ids if scene.lights[i].kind != "dome" and scene.lights[i].direct != "baked"]
     dome_lights = [scene.lights[i] for i in domes]
-    sky = (lambda d: sky_radiance(dome_lights, d)) if dome_lights else None
+    sky = sky_source(dome_lights)
     dome_runtime = bool(domes) and all(scene.lights[i].direct != "baked" for i in domes)
 
     t_base0 = time.perf_counter()

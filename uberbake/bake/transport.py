@@ -414,8 +414,10 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         cull), or None to use ``receivers_normal``. A zero row disables both (probes).
     n_rays : int gather rays per receiver.
     rng : np.random.Generator; one integer is drawn from it (see module docstring).
-    sky : callable ``sky(dirs (m, 3) float32) -> (m, 3)`` radiance of escaping rays,
-        or None (black).
+    sky : callable ``sky(dirs (m, 3) float32) -> (m, 3)`` radiance of escaping rays, or
+        None (black); ``direct.sky_source`` makes it from the dome lights. A sky with a
+        ``radiance`` (3,) attribute (``direct.ConstantSky``) is not called: every escaping ray
+        reads that one row.
     chunk_receivers : receivers traced per batch (rounded up to a multiple of
         RNG_BLOCK); None = about 2**18 rays per batch, which keeps temporaries
         near the caches (8192 x 256 rays is ~1.5x slower). Peak transient memory
@@ -473,6 +475,10 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     emissive_tri = emis.any(axis=1)
     emission_con = np.zeros((n, n_blocks, 3), np.float32) if emissive_any else None
     sky_con = np.zeros((n, n_blocks, 3), np.float32) if sky is not None else None
+    # a constant sky is one row that every escaping ray reads (dense_terms' L of one row)
+    sky_const = getattr(sky, "radiance", None)
+    if sky_const is not None:
+        sky_const = np.ascontiguousarray(sky_const, np.float32).reshape(1, 3)
     st = dict(traced=0, hits=0, escaped=0, back_face=0, unmapped=0, rescued=0, lost=0, below_horizon=0,
               t_sample=0.0, t_trace=0.0, t_map=0.0, t_assemble=0.0)
     progress("transport", 0, n)
@@ -553,7 +559,8 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         if sky is not None and n_miss:
             mi = miss[:n_miss]
             acc = np.zeros((nr, C, 3))
-            Ls = np.ascontiguousarray(sky(miss_dirs[:n_miss]), np.float32).reshape(-1, 3)
+            Ls = sky_const if sky_const is not None else \
+                np.ascontiguousarray(sky(miss_dirs[:n_miss]), np.float32).reshape(-1, 3)
             dense_terms(w, mi, Ls, con_blocks, con_signs, acc, sky_con[s0:s1])
             sky_E[s0:s1] = acc[:, 0]
             sky_SH[s0:s1] = acc[:, 1:]
