@@ -186,7 +186,7 @@ class Scene:
 # receiver's samples, ``direct_kernels`` / ``gather_kernels``), and a packet traverses the
 # BVH once for all its rays: on level.usda's draft rays, 82 -> 32 ns per shadow ray and
 # 108 -> 83 ns per gather ray against ``rtcIntersect1`` one by one, with the same answers
-# (docs/bake-benchmark.md, "Packets"). 8 is AVX2's native width; AVX-512's 16 measured no
+# (docs/bake-benchmark.md, "Fifth session"). 8 is AVX2's native width; AVX-512's 16 measured no
 # faster for occlusion and slower for closest hits. Embree answers a packet as it answers
 # its rays one at a time (tests/test_embree.py checks against embreex's single rays).
 PACKET = 8
