@@ -12,6 +12,8 @@ triangles in all, quads, so every face is triangulated), then times
   ``tri_instance``, ``tri_material``): they are a deferred value computed on first read;
 * ``read_stage + flat arrays``: the same plus the first read of those five arrays, i.e. the
   full cost of the old eager output (what a bake pays: every baker reads them);
+* the same with the reader's kernels on one thread (``UBERBAKE_THREADS=1``; by default they
+  run in pieces on the worker threads, docs/reader.md "Pieces on threads");
 * optionally ``--reference FILE``: another version of ``uberbake/usd_io/read.py`` (e.g. the
   previous commit's, ``git show HEAD~1:uberbake/usd_io/read.py > /tmp/read_ref.py``), timed the
   same way on the same stage, so before/after figures come from one run.
@@ -118,6 +120,12 @@ def floor(path: str) -> float:
     return time.perf_counter() - t0
 
 
+def _threads() -> int:
+    from uberbake.threads import work_threads
+
+    return work_threads()
+
+
 FLAT = ("tri_vertices", "tri_mesh", "tri_local", "tri_instance", "tri_material")
 
 
@@ -133,6 +141,20 @@ def reader(path: str, read_stage=None, flat: bool = False) -> tuple[float, int]:
         arrays = [getattr(scene, n) for n in FLAT]
         assert arrays[0].shape == (scene.n_triangles, 3, 3)
     return time.perf_counter() - t0, scene.n_triangles
+
+
+def one_thread(fn, *args, **kw):
+    """``fn`` with ``UBERBAKE_THREADS=1``: the reader's kernels run as one piece (the hash
+    worker thread still runs)."""
+    old = os.environ.get("UBERBAKE_THREADS")
+    os.environ["UBERBAKE_THREADS"] = "1"
+    try:
+        return fn(*args, **kw)
+    finally:
+        if old is None:
+            del os.environ["UBERBAKE_THREADS"]
+        else:
+            os.environ["UBERBAKE_THREADS"] = old
 
 
 def load_reference(file: str):
@@ -165,6 +187,7 @@ def main(argv=None) -> int:
         steps = [("baseline (USD arrays + xform)", baseline), ("floor (+ fan + world (T,3,3))", floor),
                  ("read_stage (flat deferred)", reader),
                  ("read_stage + flat arrays", lambda p: reader(p, flat=True))]
+        steps.append(("  same, kernels on 1 thread", lambda p: one_thread(reader, p, flat=True)))
         if ref is not None:
             steps.append(("reference read_stage + flat", lambda p: reader(p, ref, flat=True)))
         best = {name: (float("inf"), 0.0, None) for name, _ in steps}
@@ -192,8 +215,9 @@ def main(argv=None) -> int:
     print(f"read_stage / baseline = {t_read / t_base:.2f} (target <= 3; flat arrays deferred); "
           f"read_stage + flat arrays / baseline = {t_full / t_base:.2f}; "
           f"read_stage + flat / floor = {t_full / best[steps[1][0]][0]:.2f}")
+    print(f"read_stage + flat arrays, kernels on 1 thread / on {_threads()} = {best[steps[4][0]][0] / t_full:.2f}")
     if ref is not None:
-        print(f"reference / (read_stage + flat) = {best[steps[4][0]][0] / t_full:.2f}x")
+        print(f"reference / (read_stage + flat) = {best[steps[5][0]][0] / t_full:.2f}x")
     print("read_stage computes every MeshData (triangles, normals, UVs, materials, corner ids), bounds, lights, "
           "schema prims and input_hash; the five flat arrays (tri_vertices (T,3,3) float64, tri_mesh, tri_local, "
           "tri_instance, tri_material) are computed on their first read (row 'read_stage + flat arrays').")

@@ -548,7 +548,48 @@ def test_batched_reading_matches_one_mesh_at_a_time(new_stage, monkeypatch):
     together = read_stage(s)
     assert len(together.meshes) >= 6
     monkeypatch.setattr(rd, "BATCH_FACE_VERTICES", 1)        # every mesh is its own batch
-    alone = read_stage(s)
+    _assert_same_read(together, read_stage(s))
+
+
+def test_batch_pieces_on_threads_match_one_piece(new_stage, monkeypatch):
+    """The kernels of a batch run in pieces of meshes on the worker threads (read.PIECE_MIN):
+    the result is the one-piece result to the bit, also when a piece drops triangles (its rows
+    are packed after the run) and whatever the thread count."""
+    from uberbake.usd_io import read as rd
+
+    s = _mixed_stage(new_stage())
+    # zero-area triangles in the middle of the batch: face 1 of /F_drop (collinear) and a fan
+    # triangle of its pentagon, so pieces end with gaps that must be closed
+    add_mesh(s, "/F_drop", [(0, 0, 0), (1, 0, 0), (2, 0, 0), (1, 1, 0), (0, 1, 0), (1, 1, 0)],
+             [3, 3, 5], [0, 1, 2, 0, 1, 3, 0, 1, 3, 5, 4])
+    for i in range(5):
+        unit_quad(s, f"/G{i}", z=2.0 + i)
+    monkeypatch.setenv("UBERBAKE_THREADS", "1")
+    one = read_stage(s)
+    assert sum(m.dropped_faces for m in one.meshes) >= 1
+    monkeypatch.setattr(rd, "PIECE_MIN", 1)                  # every mesh may be a piece
+    for threads in ("2", "3", "8"):
+        monkeypatch.setenv("UBERBAKE_THREADS", threads)
+        assert len(rd._pieces(np.ones(len(one.meshes), dtype=np.int64), int(threads))) > 1
+        _assert_same_read(one, read_stage(s))
+
+
+def test_pieces_cover_the_items_in_order():
+    from uberbake.usd_io import read as rd
+
+    w = np.array([5, 0, 0, 1 << 20, 3, 3, 1 << 17, 1, 0], dtype=np.int64)
+    for threads in (1, 2, 3, 8):
+        p = rd._pieces(w, threads)
+        assert p[0][0] == 0 and p[-1][1] == len(w)
+        assert all(a < b for a, b in p) and all(p[i][1] == p[i + 1][0] for i in range(len(p) - 1))
+        assert len(p) <= max(1, 4 * threads)
+    assert rd._pieces(w, 1) == [(0, len(w))]
+    assert rd._pieces(np.full(10, 10, dtype=np.int64), 8) == [(0, 10)]         # too little work to split
+    assert rd._pieces(np.zeros(0, dtype=np.int64), 4) == [(0, 0)]
+
+
+def _assert_same_read(together, alone):
+    """Two reads of one stage give the same scene, field by field (flat arrays included)."""
     assert together.input_hash == alone.input_hash
     assert [d.message for d in together.diagnostics] == [d.message for d in alone.diagnostics]
     assert [m.path for m in together.materials] == [m.path for m in alone.materials]
@@ -796,3 +837,46 @@ def test_read_stage_leaves_no_stage_open():
     scene = read_stage(path)
     assert scene.n_triangles > 0
     assert Sdf.Layer.Find(path) is None
+
+
+def test_mesh_data_from_fields_is_the_constructor():
+    """``MeshData.from_fields`` (the reader's fast path) gives what the constructor gives, with
+    the same defaults, equality, replace and pickling, and the same TypeError on bad fields."""
+    import dataclasses
+    import pickle
+
+    a = np.arange(9, dtype=np.float64).reshape(3, 3)
+    given = dict(path="/M", points=a, triangles=np.array([[0, 1, 2]], np.int32), face_of_triangle=np.zeros(1, np.int32),
+                 normals=np.zeros((1, 3, 3), np.float32), uv_sets={}, material=np.zeros(1, np.int32),
+                 instances=np.eye(4)[None], instance_paths=("",), dropped_faces=2)
+    fast, slow = sc.MeshData.from_fields(given), sc.MeshData(**given)
+    assert [f.name for f in dataclasses.fields(fast)] == [f.name for f in dataclasses.fields(slow)]
+    for f in dataclasses.fields(slow):
+        x, y = getattr(fast, f.name), getattr(slow, f.name)
+        assert x is y or x == y, f.name
+    assert fast.receive == "lightmap" and fast.asset_path is None and fast.n_triangles == 1
+    assert repr(fast) == repr(slow)
+    assert dataclasses.replace(fast, path="/N").path == "/N"
+    back = pickle.loads(pickle.dumps(fast))
+    np.testing.assert_array_equal(back.points, a)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.path = "/X"
+    with pytest.raises(TypeError, match="unknown fields \\['colour'\\]"):
+        sc.MeshData.from_fields({**given, "colour": 1})
+    with pytest.raises(TypeError, match="missing \\['points'\\]"):
+        sc.MeshData.from_fields({k: v for k, v in given.items() if k != "points"})
+
+
+def test_hash_meta_bytes_depend_on_values_not_objects():
+    """input_hash's per-mesh meta is pickled without a memo: a string shared by two tuples and two
+    equal strings give the same bytes (the memo would write a back reference for the first)."""
+    from uberbake.usd_io.read import _meta_bytes
+
+    s = "".join(["light", "map"])
+    shared = [("/A", s, 1.5, True, None, [("st", (3, 2))]), ("/B", s, 2, False, None, [])]
+    separate = [("/A", "".join(["lig", "htmap"]), 1.5, True, None, [("st", (3, 2))]),
+                ("/B", "".join(["lightm", "ap"]), 2, False, None, [])]
+    assert shared[0][1] is shared[1][1] and separate[0][1] is not separate[1][1]
+    assert _meta_bytes(shared) == _meta_bytes(separate)
+    assert _meta_bytes(shared) != _meta_bytes([shared[1], shared[0]])
+    assert _meta_bytes([("/A", 1)]) != _meta_bytes([("/A", 1.0)]) != _meta_bytes([("/A", True)])

@@ -13,7 +13,7 @@ Rules for a kernel:
 
 * ``@kernel`` only: ``cache=True`` (compiled once per machine, stored next to the
   module, or in numba's user cache when the package folder is read-only),
-  ``nogil=True`` (the ray kernels run chunks on ``raytrace.ordered_map`` threads),
+  ``nogil=True`` (the ray kernels and the reader run pieces on ``threads.ordered_map`` threads),
   ``error_model="numpy"`` (a division by zero gives inf/nan as in numpy, which the
   caller guards, instead of raising), no ``fastmath``: the result is deterministic
   and does not depend on the thread count or chunking.

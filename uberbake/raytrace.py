@@ -11,25 +11,27 @@ in millimetres and a level of several kilometres both self-intersect neither
 nor leak through thin walls.
 
 Backends: queries go through ``uberbake.embree`` (numba loops that call the Embree library
-embreex links, one ``rtcIntersect1`` / ``rtcOccluded1`` per ray, answers written straight
-into the output arrays) where it is available, else through ``embreex.EmbreeScene.run``;
+embreex links, ``rtcIntersect8`` / ``rtcOccluded8`` per eight consecutive rays, answers
+written straight into the output arrays) where it is available, else through ``embreex.EmbreeScene.run``;
 the scene and the hits are the same (docs/bake-benchmark.md, "The Embree call").
 
 Threads: both backends release the GIL while they trace, and numpy releases it in its
 loops, so the ray kernels (``transport.build_transport``, ``direct.direct_light``)
-run their chunks on ``ray_threads()`` threads with :func:`ordered_map`. A tracer
+run their chunks on ``ray_threads()`` threads with :func:`ordered_map` (both from
+``uberbake.threads``, shared with the reader's mesh batches, re-exported here). A tracer
 may be queried from several threads at once: its BVH is committed once under a
 lock and ``rays_traced`` is counted under the same lock.
 """
 from __future__ import annotations
 
-import os
 import threading
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+
+from uberbake.threads import ordered_map, work_threads as ray_threads
+
+__all__ = ["RayTracer", "Hits", "ordered_map", "ray_threads"]
 
 CHUNK = 1 << 20
 # 64 float32 ulps of the largest coordinate, and a floor relative to the scene size.
@@ -37,66 +39,6 @@ _ULP_FACTOR = 64.0 * 2.0**-23
 _DIAG_FACTOR = 1e-6
 _FAR1 = np.full(1, np.finfo(np.float32).max / 4, np.float32)     # tfar when none is given
 _NO_IDS = np.zeros(0, np.int64)
-
-
-def ray_threads() -> int:
-    """Threads the ray kernels use: ``UBERBAKE_THREADS`` if set (>= 1), else the CPUs this
-    process may run on (at most 8: each thread holds one chunk's temporaries)."""
-    env = os.environ.get("UBERBAKE_THREADS", "").strip()
-    if env:
-        try:
-            return max(1, int(env))
-        except ValueError:
-            pass
-    try:
-        n = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        n = os.cpu_count() or 1
-    return max(1, min(8, n))
-
-
-_POOLS: dict = {}
-_POOLS_LOCK = threading.Lock()
-
-
-def _pool(threads: int) -> ThreadPoolExecutor:
-    with _POOLS_LOCK:
-        p = _POOLS.get(threads)
-        if p is None:
-            p = _POOLS[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="uberbake-ray")
-        return p
-
-
-def ordered_map(fn, jobs, threads: int | None = None):
-    """Yield ``fn(job)`` for each job of the iterable ``jobs``, in job order.
-
-    With ``threads`` > 1 (default ``ray_threads()``) up to ``threads + 1`` jobs run at once on
-    a shared thread pool, so one chunk's numpy work overlaps another chunk's Embree trace;
-    ``jobs`` itself is consumed in the calling thread, in order (draw random numbers there, or
-    give every job its own stream, and results stay bit-identical to ``threads=1``). The caller
-    must not share mutable state between jobs: each ``fn(job)`` writes only its own outputs.
-    An exception in a job is raised here, at that job's turn.
-    """
-    threads = ray_threads() if threads is None else max(1, int(threads))
-    if threads == 1 or threading.current_thread().name.startswith("uberbake-ray"):
-        for j in jobs:                    # serial (and never nest pools: a worker would wait on itself)
-            yield fn(j)
-        return
-    pool = _pool(threads)
-    pending: deque = deque()
-    try:
-        for j in jobs:
-            pending.append(pool.submit(fn, j))
-            if len(pending) > threads:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
-    finally:
-        for f in pending:                 # generator closed early or a job failed
-            f.cancel()
-        for f in pending:
-            if not f.cancelled():
-                f.exception()             # wait: the caller's arrays must outlive the job
 
 
 @dataclass(frozen=True)

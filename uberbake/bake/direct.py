@@ -33,7 +33,7 @@ import numpy as np
 from uberbake import sampling
 from uberbake.bake.error import contrast_plan
 from uberbake.errors import LightError
-from uberbake.raytrace import ordered_map
+from uberbake.threads import ordered_map
 from uberbake.sampling import _grid_shape
 
 # Shadow rays per occluded() call (receivers are chunked to stay below this; chunks this

@@ -74,7 +74,7 @@ import scipy.sparse as sp
 from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
 from uberbake.bake.gather_kernels import dense_terms, footprints, front_hits, gather_rays, gather_trace
-from uberbake.raytrace import ordered_map
+from uberbake.threads import ordered_map
 from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
 RNG_BLOCK = 256          # receivers per random stream (Latin-hypercube sample counts)

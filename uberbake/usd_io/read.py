@@ -19,6 +19,7 @@ import numpy as np
 
 from uberbake import errors
 from uberbake import scene as sc
+from uberbake import threads as _threads
 from uberbake.usd_io import lights as lux
 from uberbake.usd_io import schema
 
@@ -176,6 +177,32 @@ class _Stats:
     __slots__ = ("bad", "lo", "hi", "ntri", "uniform", "nv", "big")
 
 
+# A batch's kernels run in pieces of whole meshes on the worker threads (``uberbake.threads``)
+# when it is large enough: each piece has about the same work (points + face vertices, or
+# triangles), at least PIECE_MIN units, at most 4 per thread. Every piece writes only its own
+# meshes' rows, so the result does not depend on the pieces or the thread count (tested).
+PIECE_MIN = 1 << 16
+
+
+def _pieces(work: np.ndarray, threads: int) -> list[tuple[int, int]]:
+    """Contiguous ranges (lo, hi) covering ``len(work)`` items, of about equal summed ``work``."""
+    n = len(work)
+    total = int(work.sum()) if n else 0
+    k = min(4 * threads, total // PIECE_MIN, n) if threads > 1 else 1
+    if k <= 1:
+        return [(0, n)]
+    cuts = np.searchsorted(np.cumsum(work), total * np.arange(1, k) / k, side="left") + 1
+    bounds = [0] + [int(c) for c in np.unique(cuts) if 0 < c < n] + [n]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+def _run_pieces(fn, pieces, threads: int) -> list:
+    """[fn(lo, hi) for each piece], on the worker threads when there is more than one piece."""
+    if len(pieces) == 1:
+        return [fn(*pieces[0])]
+    return list(_threads.ordered_map(lambda p: fn(*p), pieces, threads))
+
+
 def _mesh_stats(P, counts, idx, hole, poff, foff, coff) -> _Stats:
     from uberbake.usd_io import read_kernels as rk
 
@@ -184,7 +211,10 @@ def _mesh_stats(P, counts, idx, hole, poff, foff, coff) -> _Stats:
     s.bad, s.uniform = np.empty(M, dtype=bool), np.empty(M, dtype=bool)
     s.lo, s.hi = np.empty((M, 3)), np.empty((M, 3))
     s.ntri, s.nv = np.empty(M, dtype=np.int64), np.empty(M, dtype=np.int64)
-    s.big = rk.mesh_stats(P, counts, idx, hole, poff, foff, coff, s.bad, s.lo, s.hi, s.ntri, s.uniform, s.nv)
+    threads = _threads.work_threads()
+    pieces = _pieces(np.diff(poff) + np.diff(coff), threads)
+    s.big = max(_run_pieces(lambda lo, hi: rk.mesh_stats(P, counts, idx, hole, poff, foff, coff, s.bad, s.lo, s.hi,
+                                                         s.ntri, s.uniform, s.nv, lo, hi), pieces, threads))
     return s
 
 
@@ -283,7 +313,7 @@ class _World:
         self.Wp, self.tri, self.tri_mat, self.poff, self.toff, self.lo, self.hi = Wp, tri, tri_mat, poff, toff, lo, hi
 
 
-HASH_VERSION = "uberbake-scene-v2"
+HASH_VERSION = "uberbake-scene-v3"
 _STREAMS = ("points", "counts", "indices", "holes", "normals", "uv", "material", "instances")
 
 
@@ -355,6 +385,20 @@ class _MeshHash:
         return [self.h[k].hexdigest() for k in _STREAMS]
 
 
+def _meta_bytes(meta: list) -> bytes:
+    """The per-mesh meta tuples (str, int, float, bool, None, tuples and lists of them) as bytes
+    for ``input_hash``: pickle protocol 4 without its memo (``fast``), so equal values give equal
+    bytes whatever objects hold them; 5x faster than ``repr`` on 2,000 meshes."""
+    import io
+    import pickle
+
+    f = io.BytesIO()
+    p = pickle.Pickler(f, protocol=4)
+    p.fast = True
+    p.dump(meta)
+    return f.getvalue()
+
+
 class _Hasher:
     """sha256 over a canonical stream of scalars, strings and arrays (dtype, shape, bytes).
 
@@ -391,6 +435,9 @@ class _Hasher:
                 else:
                     self._flush()
                     self.h.update(a.reshape(-1).view(np.uint8))
+            elif isinstance(x, bytes):
+                self._put(f"B{len(x)}|".encode())
+                self._put(x)
             elif isinstance(x, dict):
                 for k in sorted(x):
                     self.add(str(k), x[k])
@@ -1035,13 +1082,25 @@ class _Reader:
         Wp = np.empty_like(P) if simple.any() else _EMPTY_PTS
         wlo, whi = np.zeros((M, 3)), np.zeros((M, 3))
         used = np.zeros(P_n if simple.any() else 0, dtype=bool)
-        T = rk.fan_triangulate(P, idx, counts, hole, poff, foff, coff, left, neg1, face_mat, thr,
-                               tri, face_l, corner_fv, tri_mat, tcount, dropped, tri_dropped,
-                               mode, seq, st.uniform, buf, fn_raw, any_smooth, fac, fac3, not all_faceted,
-                               A, trans_only, simple, used, Wp, wlo, whi)
-        if T < T0:
-            tri, face_l, corner_fv, tri_mat = tri[:T], face_l[:T], corner_fv[:T], tri_mat[:T]
-            fac, fac3 = (fac[:T], fac3) if all_faceted else (fac, fac3[:T])
+        toff0 = _offsets(st.ntri)
+        threads = _threads.work_threads()
+        pieces = _pieces(st.ntri, threads)
+
+        def fan(lo, hi):
+            b = buf if len(pieces) == 1 else np.empty_like(buf)          # scratch, one per piece
+            return rk.fan_triangulate(P, idx, counts, hole, poff, foff, coff, left, neg1, face_mat, thr,
+                                      tri, face_l, corner_fv, tri_mat, tcount, dropped, tri_dropped,
+                                      mode, seq, st.uniform, b, fn_raw, any_smooth, fac, fac3, not all_faceted,
+                                      A, trans_only, simple, used, Wp, wlo, whi, lo, hi, int(toff0[lo]))
+        ends = _run_pieces(fan, pieces, threads)
+        T = int(tcount.sum())
+        if T < T0:                  # dropped triangles: each piece's rows start at its toff0, close the gaps
+            rows = [slice(int(toff0[lo]), e) for (lo, _), e in zip(pieces, ends)]
+
+            def packed(a):
+                return a[:T] if len(rows) == 1 else np.concatenate([a[r] for r in rows])
+            tri, face_l, corner_fv, tri_mat = packed(tri), packed(face_l), packed(corner_fv), packed(tri_mat)
+            fac, fac3 = (packed(fac), fac3) if all_faceted else (fac, packed(fac3))
         toff = _offsets(tcount)
         if seq and tri_dropped.any() and (mode > 0).any():
             plus0 = ~(st.uniform & ~tri_dropped) & (mode == 1)
@@ -1085,7 +1144,9 @@ class _Reader:
             vcls = np.array([_INTERP_CLASS[i] for _, _, i in specs], dtype=np.int8)
             soff = _offsets(tcount[ks])
             out = np.empty((int(soff[-1]), 3, V.shape[1]), dtype=np.float32)
-            rk.corner_gather(tri, face_l, corner_fv, toff, ks, np.ascontiguousarray(V), voff, vcls, out)
+            V = np.ascontiguousarray(V)
+            _run_pieces(lambda lo, hi: rk.corner_gather(tri, face_l, corner_fv, toff, ks, V, voff, vcls, out, lo, hi,
+                                                        int(soff[lo])), _pieces(tcount[ks], threads), threads)
             uv_out[name] = (out, soff, {int(k): i for i, k in enumerate(ks)})
             if len(order) == 1 and all(v.dtype == np.float32 for v in vals):
                 uv_hash = V                 # the batch's part of the "uv" hash stream, as one array
@@ -1440,11 +1501,15 @@ def _flat_arrays(mesh_records, flat_src, counts) -> dict:
     tri_local = np.empty(T, dtype=np.int32)
     tri_instance = np.empty(T, dtype=np.int32)
     tri_material = np.empty(T, dtype=np.int32)
-    rec_off = _offsets(np.asarray(counts, dtype=np.int64)).tolist()
+    rec_off = _offsets(np.asarray(counts, dtype=np.int64))
+    threads = _threads.work_threads()
     for w, ks, rr in _runs(flat_src):
-        rk.flat_gather(w.Wp, w.tri, w.poff, w.toff, w.tri_mat, np.array(ks, dtype=np.int64),
-                       np.arange(rr.start, rr.stop, dtype=np.int32), tri_vertices, tri_mesh, tri_local,
-                       tri_instance, tri_material, rec_off[rr.start])
+        ks = np.array(ks, dtype=np.int64)
+        rec = np.arange(rr.start, rr.stop, dtype=np.int32)
+        _run_pieces(lambda lo, hi: rk.flat_gather(w.Wp, w.tri, w.poff, w.toff, w.tri_mat, ks[lo:hi], rec[lo:hi],
+                                                  tri_vertices, tri_mesh, tri_local, tri_instance, tri_material,
+                                                  int(rec_off[rr.start + lo])),
+                    _pieces(w.toff[ks + 1] - w.toff[ks], threads), threads)
     for i, src in enumerate(flat_src):
         if src is not None:
             continue
@@ -1643,7 +1708,8 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
             g["instance_paths"] = ipaths
             if pkey is not None:
                 g["asset_path"] = _asset_path(stage, ipaths[0], spath, pkey)
-            mesh_records.append(sc.MeshData(path=path, prototype=pkey, **g))
+            g["path"], g["prototype"] = path, pkey
+            mesh_records.append(sc.MeshData.from_fields(g))
             flat_src.append((world, k) if len(job.placements) == 1 else None)
             mesh_paths.append(proxies)
             if spath in rd.mesh_light_prims:
@@ -1706,7 +1772,7 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
     ids = [_layer_path(root_layer)] + sorted({_layer_path(lyr) for lyr in used} - {_layer_path(root_layer)})
 
     h = _Hasher()
-    h.add(HASH_VERSION, mpu, up, time_value, repr(rd.mesh_hash.meta), rd.mesh_hash.digests())
+    h.add(HASH_VERSION, mpu, up, time_value, _meta_bytes(rd.mesh_hash.meta), rd.mesh_hash.digests())
     for mt in rd.materials:
         tex = []
         for f in (mt.diffuse_texture, mt.emissive_texture):

@@ -31,8 +31,8 @@ __all__ = ["mesh_stats", "fan_triangulate", "face_normals", "smooth_point_normal
 
 
 @kernel
-def mesh_stats(P, counts, idx, hole, poff, foff, coff, bad, lo, hi, ntri, uniform, nv):
-    """Per-mesh geometry checks and sizes of a batch, in one pass.
+def mesh_stats(P, counts, idx, hole, poff, foff, coff, bad, lo, hi, ntri, uniform, nv, m_lo, m_hi):
+    """Per-mesh geometry checks and sizes of meshes m_lo..m_hi of a batch, in one pass.
 
     P (p, 3) float64; counts (F,) int64; idx (C,) int32; hole (F,) bool (face is a hole);
     poff, foff, coff (M + 1,) int64. Writes, per mesh m: bad[m] (bool: a non-finite point, a
@@ -40,11 +40,10 @@ def mesh_stats(P, counts, idx, hole, poff, foff, coff, bad, lo, hi, ntri, unifor
     lo[m], hi[m] (3,) float64 object-space AABB of all its points (+inf / -inf when none);
     ntri[m] int64 fan triangles of its valid faces (>= 3 vertices, not holes); uniform[m]
     (bool: has faces, all valid, all with the same count); nv[m] int64 its first face's count
-    (0 when none). Returns the largest face vertex count of the batch (int64).
+    (0 when none). Returns the largest face vertex count of those meshes (int64).
     """
-    M = len(poff) - 1
     big = 0
-    for m in range(M):
+    for m in range(m_lo, m_hi):
         b = False
         l0 = l1 = l2 = np.inf
         h0 = h1 = h2 = -np.inf
@@ -98,8 +97,8 @@ def _cross(P, i0, i1, i2):
 def fan_triangulate(P, idx, counts, hole, poff, foff, coff, left, neg, face_mat, thr,
                     tri, face_l, corner_fv, tri_mat, tcount, dropped, tri_dropped,
                     mode, seq, uniform, buf, fn_raw, store, fac, fac3, three,
-                    A, trans_only, simple, used, Wp, lo, hi):
-    """Fan-triangulate every valid face of a batch, drop zero-area triangles, and per mesh
+                    A, trans_only, simple, used, Wp, lo, hi, m_lo, m_hi, t_lo):
+    """Fan-triangulate every valid face of meshes m_lo..m_hi of a batch, drop zero-area triangles, and per mesh
     (while its data is in cache) compute its face normals and its world points and bounds.
 
     P, idx, counts, hole, poff, foff, coff as ``mesh_stats``; left, neg (M,) bool (leftHanded;
@@ -115,11 +114,12 @@ def fan_triangulate(P, idx, counts, hole, poff, foff, coff, left, neg, face_mat,
     is not ``uniform`` (M,) bool or dropped a triangle); for
     ``simple`` meshes ``_mesh_world`` (A, trans_only, used (p,) bool scratch, False in; Wp (p, 3)
     float64, rows of other meshes left as they are; lo, hi (M, 3)).
-    Returns T, the number of triangles kept.
+    Triangles are written from row t_lo on; returns the row after the last one kept (t_lo + the
+    number kept). Meshes m_lo..m_hi touch only their own rows of every output (and of ``used``),
+    so disjoint mesh ranges can run at once on different threads, each with its own ``buf``.
     """
-    M = len(poff) - 1
-    T = 0
-    for m in range(M):
+    T = t_lo
+    for m in range(m_lo, m_hi):
         t_start = T
         pb, cb, fb = poff[m], coff[m], foff[m]
         th = thr[m]
@@ -437,13 +437,13 @@ def _put2(out, o, j, V, r):
 
 
 @kernel
-def corner_gather(tri, face_l, corner_fv, toff, ks, V, voff, vcls, out):
-    """Per-corner values of one UV primvar over the meshes ks (S,) int64 (ascending): mesh ks[i]'s
-    values are V[voff[i]:voff[i + 1]] (V (n, 2) float32) with interpolation class vcls[i] (as
-    ``corner_normals``); its triangles fill out (sum of their counts, 3, 2) float32 in order.
+def corner_gather(tri, face_l, corner_fv, toff, ks, V, voff, vcls, out, i_lo, i_hi, o):
+    """Per-corner values of one UV primvar over the meshes ks[i_lo:i_hi] (ks (S,) int64,
+    ascending): mesh ks[i]'s values are V[voff[i]:voff[i + 1]] (V (n, 2) float32) with
+    interpolation class vcls[i] (as ``corner_normals``); its triangles fill out (sum of their
+    counts over ks, 3, 2) float32 in order, from row o on (the rows of ks[:i_lo]).
     Non-finite values become 0."""
-    o = 0
-    for i in range(len(ks)):
+    for i in range(i_lo, i_hi):
         k = ks[i]
         vb = voff[i]
         cl = vcls[i]
