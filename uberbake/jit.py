@@ -47,7 +47,7 @@ import os
 import numba
 import numpy as np
 
-__all__ = ["kernel", "sincos"]
+__all__ = ["kernel", "sincos", "sincos_block", "uniform"]
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath=False, boundscheck=False)
 
@@ -135,6 +135,19 @@ def sincos(x):
     s_sign = 1.0 - 2.0 * (iq >> 1)
     c_sign = 1.0 - 2.0 * ((iq + 1) >> 1 & 1)
     return s_ * s_sign, c_ * c_sign
+
+
+@kernel
+def sincos_block(phi, k, sn, cs):
+    """sn[s], cs[s] = sincos(phi[s]) for s < k: one receiver's angles in a loop of its own.
+
+    Inside a sample loop that pushes rays conditionally, ``sincos`` cost ~14 ns a sample (its
+    polynomials are one long dependency chain the loop's other work cannot hide); in a loop
+    with nothing else LLVM vectorises it (measured: emit_distant 27 -> 15 ns a sample, the
+    same bits). The emit kernels and the gather rays therefore take a receiver's uniforms and
+    angles first (scalar), then their sines and cosines here, then sample."""
+    for s in range(k):
+        sn[s], cs[s] = sincos(phi[s])
 
 
 # -- counter-based uniforms ---------------------------------------------------------

@@ -40,7 +40,7 @@ import math
 
 import numpy as np
 
-from uberbake.jit import kernel, sincos, uniform
+from uberbake.jit import kernel, sincos_block, uniform
 
 _PI = math.pi
 _INV_2PI = 0.5 / math.pi
@@ -228,11 +228,10 @@ def _srect_setup(px, py, pz, lp):
 
 
 @kernel
-def _srect_point(px, py, pz, lp, st, u0, u1):
-    """Point (3 floats) of the spherical rectangle for uniforms (u0, u1)."""
+def _srect_point(px, py, pz, lp, st, sin_au, cos_au, u1):
+    """Point (3 floats) of the spherical rectangle for uniforms (u0, u1), given sincos of
+    ``_srect_au(st, u0)``."""
     x0, x1, y0, y1, z0, flip, ga, gb, b0, b1, _ = st
-    au = u0 * ga + (u0 - 1) * gb
-    sin_au, cos_au = sincos(au)
     fu = (cos_au * b0 - b1) / (sin_au if abs(sin_au) > 1e-300 else 1e-300)
     cu = math.copysign(1.0 / math.sqrt(fu * fu + b0 * b0), fu)
     if cu < -_ONE_MINUS_EPS:
@@ -254,6 +253,13 @@ def _srect_point(px, py, pz, lp, st, u0, u1):
     return (px + xu * lp[3] + yv * lp[6] + zs * lp[9],
             py + xu * lp[4] + yv * lp[7] + zs * lp[10],
             pz + xu * lp[5] + yv * lp[8] + zs * lp[11])
+
+
+@kernel
+def _srect_au(st, u0):
+    """The spherical rectangle's azimuth-like angle for uniform u0 (its sincos is taken in a
+    receiver's vectorised pre-pass, ``jit.sincos_block``)."""
+    return u0 * st[6] + (u0 - 1) * st[7]
 
 
 @kernel
@@ -296,6 +302,7 @@ def emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
     1/area, ortho, min_omega] (29)."""
     m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
+    U0, U1, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -313,10 +320,15 @@ def emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
         pdf_s = 1.0 / st[10] if st[10] > 0.0 else 0.0
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
+            U0[s], U1[s] = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
+            PHI[s] = _srect_au(st, U0[s])
+        if spherical:
+            sincos_block(PHI, k, SN, CS)
+        for s in range(k):
+            u0, u1 = U0[s], U1[s]
             if spherical:
-                x0, x1, x2 = _srect_point(px, py, pz, lp, st, u0, u1)
+                x0, x1, x2 = _srect_point(px, py, pz, lp, st, SN[s], CS[s], u1)
                 d0, d1, d2 = x0 - px, x1 - py, x2 - pz
                 dd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
                 q = dd if dd > 0.0 else 1.0
@@ -349,6 +361,7 @@ def emit_disk(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
     """Disk light. lp: [o(3), m3[0] (3), m3[1] (3), n_emit(3), 1/area, radius] (14)."""
     m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
+    RAD, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -366,12 +379,14 @@ def emit_disk(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
             a = 2.0 * u0 - 1.0                  # concentric map (Shirley-Chiu)
             b = 2.0 * u1 - 1.0
             if abs(a) > abs(b):
-                rad = a
-                theta = (_PI / 4.0) * (b / a)
+                RAD[s] = a
+                PHI[s] = (_PI / 4.0) * (b / a)
             else:
-                rad = b
-                theta = _PI / 2.0 - (_PI / 4.0) * (a / b) if b != 0.0 else 0.0
-            sn, cs = sincos(theta)
+                RAD[s] = b
+                PHI[s] = _PI / 2.0 - (_PI / 4.0) * (a / b) if b != 0.0 else 0.0
+        sincos_block(PHI, k, SN, CS)
+        for s in range(k):
+            rad, sn, cs = RAD[s], SN[s], CS[s]
             qx = rad * cs * lp[13]
             qy = rad * sn * lp[13]
             x0 = lp[0] + qx * lp[3] + qy * lp[6]
@@ -396,6 +411,7 @@ def emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, 
     m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     R = lp[3]
+    U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -419,15 +435,16 @@ def emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, 
         eps_r = _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light)
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
+            U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
-            tt = u0 * omc
+            PHI[s] = 2.0 * _PI * u1
+        sincos_block(PHI, k, SN, CS)
+        for s in range(k):
+            tt = U0[s] * omc
             cos_t = 1.0 - tt
             rr = math.sqrt(max(0.0, tt * (2.0 - tt)))
-            phi = 2.0 * _PI * u1
-            sn, cs = sincos(phi)
-            lx = rr * cs
-            ly = rr * sn
+            lx = rr * CS[s]
+            ly = rr * SN[s]
             w0 = lx * t0 + ly * b0 + cos_t * a0
             w1 = lx * t1 + ly * b1 + cos_t * a1
             w2 = lx * t2 + ly * b2 + cos_t * a2
@@ -464,6 +481,7 @@ def emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp
     m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     r_, ln, jac0 = lp[24], lp[25], lp[26]
+    U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -483,11 +501,13 @@ def emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp
         arc_jac0 = jac0 * (half / _PI)                   # 2 pi r ln over the arc's share of 2 pi
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
+            U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
-            xl = (u0 - 0.5) * ln
-            phi = phi0 + half * (2.0 * u1 - 1.0)
-            sp, cp = sincos(phi)
+            PHI[s] = phi0 + half * (2.0 * u1 - 1.0)
+        sincos_block(PHI, k, SN, CS)
+        for s in range(k):
+            xl = (U0[s] - 0.5) * ln
+            sp, cp = SN[s], CS[s]
             rc, rs = r_ * cp, r_ * sp
             x0 = lp[0] + xl * lp[3] + rc * lp[6] + rs * lp[9]
             x1 = lp[1] + xl * lp[4] + rc * lp[7] + rs * lp[10]
@@ -531,25 +551,28 @@ def emit_distant(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp,
     omc = min(max(omc, 0.0), 2.0)
     delta = not omc > 0.0
     pdf = 1.0 if delta else _INV_2PI / omc
+    U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
         g = sel[r]
         ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
-        ix, iy = 0, 0
+        if not delta:
+            ix, iy = 0, 0
+            for s in range(k):
+                U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
+                ix, iy = _next_cell(ix, iy, gb)
+                PHI[s] = 2.0 * _PI * u1
+            sincos_block(PHI, k, SN, CS)
         for s in range(k):
-            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
-            ix, iy = _next_cell(ix, iy, gb)
             if delta:
                 w0, w1, w2 = a0, a1, a2
             else:
-                tt = u0 * omc
+                tt = U0[s] * omc
                 z = 1.0 - tt
                 rr = math.sqrt(max(0.0, tt * (2.0 - tt)))
-                phi = 2.0 * _PI * u1
-                sn, cs = sincos(phi)
-                lx, ly = rr * cs, rr * sn
+                lx, ly = rr * CS[s], rr * SN[s]
                 w0 = lx * t0 + ly * b0 + z * a0
                 w1 = lx * t1 + ly * b1 + z * a1
                 w2 = lx * t2 + ly * b2 + z * a2
@@ -569,6 +592,7 @@ def emit_dome(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
     (``sampling.mixture_hemisphere``), the uniform sphere for probes. lp: [cosine fraction]."""
     m, k = sel.shape[0], u.shape[1]
     f = min(max(lp[0], 0.0), 1.0)
+    U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -579,9 +603,12 @@ def emit_dome(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
         (t0, t1, t2), (b0, b1, b2) = _frame(ax, ay, az)
         ix, iy = 0, 0
         for s in range(k):
-            u0, u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
+            U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
-            phi = 2.0 * _PI * u1
+            PHI[s] = 2.0 * _PI * u1
+        sincos_block(PHI, k, SN, CS)
+        for s in range(k):
+            u0 = U0[s]
             if pr:
                 z = 1.0 - 2.0 * u0
                 rr = math.sqrt(max(0.0, 1.0 - z * z))
@@ -594,8 +621,7 @@ def emit_dome(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
                     ua = min((u0 - f) / max(1.0 - f, 1e-300), _ONE_MINUS_EPS)
                     z = ua
                     rr = math.sqrt(max(0.0, 1.0 - z * z))
-            sn, cs = sincos(phi)
-            lx, ly = rr * cs, rr * sn
+            lx, ly = rr * CS[s], rr * SN[s]
             w0 = lx * t0 + ly * b0 + z * ax
             w1 = lx * t1 + ly * b1 + z * ay
             w2 = lx * t2 + ly * b2 + z * az

@@ -19,7 +19,7 @@ import numpy as np
 
 from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
 from uberbake.embree import intersect_rays
-from uberbake.jit import kernel, sincos, uniform
+from uberbake.jit import kernel, sincos_block, uniform
 
 __all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms"]
 
@@ -56,6 +56,7 @@ def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted,
     pdf_uni = np.float32((1.0 - f) / (2.0 * np.pi))
     f_div = max(f, 1e-300)
     g_div = max(1.0 - f, 1e-300)
+    U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     kept = 0
     for i in range(n):
         nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
@@ -68,18 +69,22 @@ def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted,
         tl = tilted[i]
         p = 0                              # cell (p, q) = (j // b, j % b), without divisions
         q = -1
-        for j in range(k):
-            q += 1
+        for j in range(k):                 # uniforms and angles, then their sincos in a loop of
+            q += 1                         # its own (vectorised: jit.sincos_block)
             if q == grid_b:
                 q = 0
                 p += 1
             if grid_a > 0:
                 c = ((first + i) * k + j) * 2
-                u0 = min((p + uniform(root, c)) / grid_a, _ONE_MINUS)
+                U0[j] = min((p + uniform(root, c)) / grid_a, _ONE_MINUS)
                 u1 = min((q + uniform(root, c + 1)) / grid_b, _ONE_MINUS)
             else:
-                u0 = u_given[i, j, 0]
+                U0[j] = u_given[i, j, 0]
                 u1 = u_given[i, j, 1]
+            PHI[j] = 2.0 * np.pi * u1
+        sincos_block(PHI, k, SN, CS)
+        for j in range(k):
+            u0 = U0[j]
             if u0 < f:
                 ua = np.float32(min(u0 / f_div, _ONE_MINUS))
                 z = np.float32(math.sqrt(np.float32(1.0) - ua))
@@ -88,9 +93,8 @@ def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted,
                 ua = np.float32(min((u0 - f) / g_div, _ONE_MINUS))
                 z = ua
                 r = np.float32(math.sqrt(max(np.float32(0.0), np.float32(1.0) - ua * ua)))
-            sn, cs = sincos(2.0 * np.pi * u1)
-            x = r * np.float32(cs)
-            y = r * np.float32(sn)
+            x = r * np.float32(CS[j])
+            y = r * np.float32(SN[j])
             dx = x * tx + y * bx + z * nx32
             dy = x * ty + y * by + z * ny32
             dz = x * tz + y * bz + z * nz32
