@@ -753,3 +753,12 @@ def test_sincos_matches_libm():
     run(x, out)
     assert np.abs(out[:, 0] - np.sin(x)).max() < 4e-16
     assert np.abs(out[:, 1] - np.cos(x)).max() < 4e-16
+    # the vectorised block form the emit kernels use gives the same bits, first k only
+    from uberbake.jit import sincos_block
+
+    k = x.size - 7
+    sn, cs = np.full(x.size, 9.0), np.full(x.size, 9.0)
+    sincos_block(x, k, sn, cs)
+    np.testing.assert_array_equal(sn[:k], out[:k, 0])
+    np.testing.assert_array_equal(cs[:k], out[:k, 1])
+    assert (sn[k:] == 9.0).all() and (cs[k:] == 9.0).all()
