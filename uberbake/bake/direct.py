@@ -616,13 +616,15 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
     sh = np.zeros((n, nc, 3))
     rays = 0
     k_req = max(int(n_samples), 1)
-    probe = np.ascontiguousarray(np.linalg.norm(normals, axis=-1) < 0.5)
-    origins = np.ascontiguousarray(tracer.offset(points, np.where(probe[:, None], 0.0, _unit(gn))), np.float64)
+    from uberbake.bake import direct_kernels as K
+
     points = np.ascontiguousarray(points)
     normals = np.ascontiguousarray(normals)
+    probe = np.empty(n, bool)
+    origins = np.empty((n, 3))
+    K.receivers_setup(points, normals, np.ascontiguousarray(gn), *tracer.epsilon_params(), probe, origins)
     shadow_tracers = shadow_tracers or {}
     ids = list(light_ids)
-    from uberbake.bake import direct_kernels as K
 
     def jobs():
         """(light, tracer, sel, (u, root, ga, gb), done, prep) per receiver chunk, in order:
@@ -667,7 +669,6 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
             continue
         rays += nrays
         K.scatter_add(E, sh, E_var, sel, acc, var if var is not None else _NO_VAR, var is not None)
-    E = np.where(np.isfinite(E), E, 0.0)
-    sh = np.where(np.isfinite(sh), sh, 0.0)
-    E_var = np.where(np.isfinite(E_var), E_var, 0.0)
+    for a in (E, sh, E_var):
+        K.zero_non_finite(a.reshape(-1))
     return DirectResult(E=E, sh=sh, rays=rays, E_var=E_var)

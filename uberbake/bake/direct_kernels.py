@@ -762,3 +762,36 @@ def cull_bound(points, normals, probe, c, rb, lit):
                  + (c[2] - points[i, 2]) * normals[i, 2])
             if not d > -rb:
                 lit[i] = False
+
+
+@kernel
+def receivers_setup(points, normals, gn, ulp, floor, probe, origins):
+    """``direct_light``'s per-call receiver set-up in one pass, with numpy's arithmetic:
+    probe[i] = |normals[i]| < 0.5 (a probe: rows of zeros), origins[i] = points[i] moved
+    ``RayTracer.epsilon`` = max(ulp max_j |p_j|, floor) along the unit geometric normal gn[i]
+    (0 for a probe, and where |gn[i]| = 0). points, normals, gn (n, 3) float64; probe (n,)
+    bool; origins (n, 3) float64."""
+    for i in range(points.shape[0]):
+        a0, a1, a2 = normals[i, 0], normals[i, 1], normals[i, 2]
+        pr = math.sqrt((a0 * a0 + a1 * a1) + a2 * a2) < 0.5
+        probe[i] = pr
+        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+        if pr:
+            d0 = d1 = d2 = 0.0
+        else:
+            g0, g1, g2 = gn[i, 0], gn[i, 1], gn[i, 2]
+            nn = math.sqrt((g0 * g0 + g1 * g1) + g2 * g2)
+            q = nn if nn > 0.0 else 1.0
+            d0, d1, d2 = g0 / q, g1 / q, g2 / q
+        e = max(ulp * max(max(abs(p0), abs(p1)), abs(p2)), floor)
+        origins[i, 0] = p0 + d0 * e
+        origins[i, 1] = p1 + d1 * e
+        origins[i, 2] = p2 + d2 * e
+
+
+@kernel
+def zero_non_finite(a):
+    """a (flat float64 view) with every NaN and +-inf set to 0, in place."""
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            a[i] = 0.0

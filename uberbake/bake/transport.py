@@ -74,7 +74,7 @@ import scipy.sparse as sp
 from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
 from uberbake.bake.gather_kernels import dense_terms, footprints, front_hits, gather_rays, gather_trace
-from uberbake.threads import ordered_map
+from uberbake.threads import ordered_map, work_threads
 from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
 RNG_BLOCK = 256          # receivers per random stream (Latin-hypercube sample counts)
@@ -82,6 +82,7 @@ _NO_UNIFORMS = np.zeros((0, 0, 2))
 _SUB_RAYS = 2048         # rays per sub-batch of the fused gather kernel (its buffers: ~150 KB)
 _GATHER_RAYS = 1 << 20   # rays per block when applying the operator (bounds transient memory)
 _CHUNK_RAYS = 1 << 18     # default rays per traced batch
+_CHUNKS_PER_THREAD = 4    # with several threads, at least this many batches per thread (if RNG_BLOCK allows)
 
 __all__ = ["Transport", "BounceResult", "TexelLookup", "build_transport", "solve_bounces",
            "project_sh", "RNG_BLOCK"]
@@ -420,7 +421,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         reads that one row.
     chunk_receivers : receivers traced per batch (rounded up to a multiple of
         RNG_BLOCK); None = about 2**18 rays per batch, which keeps temporaries
-        near the caches (8192 x 256 rays is ~1.5x slower). Peak transient memory
+        near the caches (8192 x 256 rays is ~1.5x slower), and with several threads at
+        least 4 batches per thread where RNG_BLOCK allows (with 3 batches on 2 threads the
+        last ran alone). Peak transient memory
         is about 250 bytes * chunk * n_rays on top of the operator.
     sh_order : 1 (L1, 4 coefficients) or 2 (L2, 9).
     cosine_fraction : cosine share of the defensive sampling mixture.
@@ -453,6 +456,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     root = int(rng.integers(0, 2**63 - 1))
     if chunk_receivers is None:
         chunk_receivers = max(1, _CHUNK_RAYS // N)
+        t = work_threads() if threads is None else max(1, int(threads))
+        if t > 1:     # at least _CHUNKS_PER_THREAD chunks a thread: no thread idles at the end
+            chunk_receivers = min(chunk_receivers, -(-n // (_CHUNKS_PER_THREAD * t)))
     chunk = max(RNG_BLOCK, -(-int(chunk_receivers) // RNG_BLOCK) * RNG_BLOCK)
     # receivers whose shading normal leaves the geometric hemisphere need the horizon test
     no_geo = ~(np.abs(gnm).sum(1) > 0)
