@@ -250,6 +250,25 @@ def front_hits(tri, dirs, ng, tfar, out, miss):
 
 
 @kernel
+def emissive_hits(tri, emis, rays, L):
+    """The rays whose front hit is on an emitting triangle, for ``dense_terms``: tri (m,) int64
+    front hits (-1 none), emis (T + 1, 3) float32 radiance per triangle (a row is emitting
+    when any value is non-zero, as ``emis.any(axis=1)``). Writes their indices (ascending) to
+    rays (m,) int64 and their radiance to L (m, 3) float32; returns how many."""
+    c = 0
+    for r in range(tri.shape[0]):
+        t = tri[r]
+        if t < 0:
+            continue
+        L0, L1, L2 = emis[t, 0], emis[t, 1], emis[t, 2]
+        if L0 != 0 or L1 != 0 or L2 != 0:
+            rays[c] = r
+            L[c, 0], L[c, 1], L[c, 2] = L0, L1, L2
+            c += 1
+    return c
+
+
+@kernel
 def dense_terms(w, rays, L, blocks, signs, out, con):
     """Add the gather rays' dense radiance terms (emission at hits, sky at misses) to receivers.
 

@@ -73,7 +73,8 @@ import scipy.sparse as sp
 
 from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
-from uberbake.bake.gather_kernels import dense_terms, footprints, front_hits, gather_rays, gather_trace
+from uberbake.bake.gather_kernels import (dense_terms, emissive_hits, footprints, front_hits, gather_rays,
+                                          gather_trace)
 from uberbake.threads import ordered_map, work_threads
 from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
@@ -478,7 +479,6 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     sky_SH = np.zeros((n, nc, 3))
     con_blocks, con_signs, _ = contrast_plan(N)
     n_blocks = con_blocks.shape[0]
-    emissive_tri = emis.any(axis=1)
     emission_con = np.zeros((n, n_blocks, 3), np.float32) if emissive_any else None
     sky_con = np.zeros((n, n_blocks, 3), np.float32) if sky is not None else None
     # a constant sky is one row that every escaping ray reads (dense_terms' L of one row)
@@ -556,10 +556,12 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         del status
         # dense terms: emission at front hits, sky at misses (summed per receiver, compiled)
         if emissive_any and n_front:
-            ei = np.flatnonzero(emissive_tri[tri_s])              # tri_s -1 reads row T: not emissive
-            if ei.size:
+            ei = np.empty(nr * N, np.int64)
+            Le = np.empty((nr * N, 3), np.float32)
+            ne = emissive_hits(tri_s, emis, ei, Le)
+            if ne:
                 acc = np.zeros((nr, C, 3))
-                dense_terms(w, ei, emis[tri_s[ei]], con_blocks, con_signs, acc, emission_con[s0:s1])
+                dense_terms(w, ei[:ne], Le[:ne], con_blocks, con_signs, acc, emission_con[s0:s1])
                 emission_E[s0:s1] = acc[:, 0]
                 emission_SH[s0:s1] = acc[:, 1:]
         if sky is not None and n_miss:
