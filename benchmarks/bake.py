@@ -20,7 +20,7 @@ a fresh subprocess runs ``bake_stage`` and reports:
                     accumulation), on ``raytrace.ray_threads()`` threads, less the
                     benchmark's own spill writes (their time / threads: they hold one
                     lock, so at least that much wall time went to them); the compiled
-                    kernels are loaded first by untimed draft bakes of three sample
+                    kernels are loaded first by untimed draft bakes of four sample
                     stages (a one-time cost per process, like the BVH build; its time
                     is in the JSON as ``warmup_s``);
     raw time      = wall time of the replayed intersect/occluded calls of those kernels,
@@ -118,11 +118,13 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     # The compiled kernels load from numba's on-disk cache on their first call in a
     # process (and are compiled on the first run on a machine, seconds each): a one-time
     # cost like Embree's BVH build, paid here by untimed draft bakes of the sample stages
-    # whose lights cover every kind (rect; dome, distant, sphere; disk, cylinder) before the
-    # measured bake.
+    # whose lights cover every kind (rect; dome, distant, sphere; disk, cylinder) and, with the
+    # furnace, emissive surfaces, before the measured bake. (Without the furnace its own bake
+    # loaded the emission kernel inside the timed gather: 0.18 s against 5 ms.)
     t_w = time.perf_counter()
     warm = tempfile.mkdtemp(prefix="ubbench_warm_")
-    for i, name in enumerate(("cornell_box.usda", "two_rooms.usda", os.path.join("level", "level.usda"))):
+    for i, name in enumerate(("cornell_box.usda", "two_rooms.usda", os.path.join("level", "level.usda"),
+                              "furnace.usda")):
         pipeline.bake_stage(os.path.join(ROOT, "stages", name), os.path.join(warm, f"warm{i}.usda"),
                             quality="draft")
     warmup_s = time.perf_counter() - t_w

@@ -762,3 +762,28 @@ def test_sincos_matches_libm():
     np.testing.assert_array_equal(sn[:k], out[:k, 0])
     np.testing.assert_array_equal(cs[:k], out[:k, 1])
     assert (sn[k:] == 9.0).all() and (cs[k:] == 9.0).all()
+
+
+def test_distant_receivers_facing_away_are_skipped_exactly():
+    """emit_distant skips a receiver whose horizon hides the whole cone (its normal more than
+    90 degrees + the half angle from the axis) before sampling it: rays and sums are still the
+    reference sampler's (which has no such shortcut), with normals on both sides of that
+    angle, 1e-7 rad from it too, for a cone, a delta and a cone wider than a hemisphere."""
+    rng = np.random.default_rng(5)
+    th = np.radians(np.array([30.0, 89.0, 94.0, 95.0 - 5e-6, 95.0 + 5e-6, 96.0, 120.0, 179.0]))
+    th = np.concatenate([th, np.radians(95.0) + np.array([-1e-7, 1e-7]), rng.uniform(0, np.pi, 40)])
+    ph = rng.uniform(0, 2 * np.pi, th.size)
+    nrm = np.column_stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
+    pts = np.column_stack([rng.uniform(-1, 1, th.size), rng.uniform(-1, 1, th.size), np.zeros(th.size)])
+    tracer = RayTracer(SLAB + np.array([50.0, 50.0, 0.0]))           # far aside: blocks nothing here
+    for ang in (10.0, 0.0, 200.0):
+        lights = [light("distant", frame(), 2.0, angle=ang)]
+        got = direct_light(lights, [0], tracer, pts, nrm, np.zeros(th.size, int), n_samples=16,
+                           rng=np.random.default_rng(3))
+        E, sh, var, rays = reference_direct(lights, tracer, pts, nrm, 16, np.random.default_rng(3))
+        assert got.rays == rays > 0
+        np.testing.assert_allclose(got.E, E, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(got.sh, sh, rtol=1e-12, atol=1e-15)
+        if ang == 10.0:
+            away = th > np.radians(95.0) + 1e-6
+            assert (got.E[away] == 0).all() and (got.E[th < np.radians(94.0)] > 0).all()

@@ -551,6 +551,10 @@ def emit_distant(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp,
     omc = min(max(omc, 0.0), 2.0)
     delta = not omc > 0.0
     pdf = 1.0 if delta else _INV_2PI / omc
+    # a receiver whose normal is more than 90 degrees + the half angle from the axis has the
+    # whole cone below its horizon: every sample would fail _push's cos > 0 (the margin covers
+    # the rounding of the sampled directions), so it is skipped before sampling
+    away = -math.sqrt(omc * (2.0 - omc)) - 1e-6 if omc < 1.0 else -2.0
     U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
@@ -558,6 +562,8 @@ def emit_distant(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp,
         ox, oy, oz = origins[g, 0], origins[g, 1], origins[g, 2]
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
+        if not pr and a0 * nx + a1 * ny + a2 * nz < away:
+            continue
         if not delta:
             ix, iy = 0, 0
             for s in range(k):

@@ -98,8 +98,9 @@ def fan_triangulate(P, idx, counts, hole, poff, foff, coff, left, neg, face_mat,
                     tri, face_l, corner_fv, tri_mat, tcount, dropped, tri_dropped,
                     mode, seq, uniform, buf, fn_raw, store, fac, fac3, three,
                     A, trans_only, simple, used, Wp, lo, hi, m_lo, m_hi, t_lo):
-    """Fan-triangulate every valid face of meshes m_lo..m_hi of a batch, drop zero-area triangles, and per mesh
-    (while its data is in cache) compute its face normals and its world points and bounds.
+    """Fan-triangulate every valid face of meshes m_lo..m_hi of a batch, drop zero-area
+    triangles, and per mesh (while its data is in cache) compute its face normals and its world
+    points and bounds.
 
     P, idx, counts, hole, poff, foff, coff as ``mesh_stats``; left, neg (M,) bool (leftHanded;
     single placement with det < 0); face_mat (F,) int32 material per face; thr (M,) float64: a
