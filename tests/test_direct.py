@@ -787,3 +787,14 @@ def test_distant_receivers_facing_away_are_skipped_exactly():
         if ang == 10.0:
             away = th > np.radians(95.0) + 1e-6
             assert (got.E[away] == 0).all() and (got.E[th < np.radians(94.0)] > 0).all()
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_zero_non_finite_is_nan_to_num(dtype):
+    from uberbake.jit import zero_non_finite
+
+    a = np.array([1.5, np.nan, np.inf, -np.inf, -0.0, 3e38, -2.0, np.finfo(dtype).tiny], dtype)
+    want = np.nan_to_num(a.copy(), nan=0.0, posinf=0.0, neginf=0.0)
+    zero_non_finite(a)
+    np.testing.assert_array_equal(a, want)
+    assert a.dtype == dtype and np.signbit(a[4])          # finite values untouched, -0.0 too

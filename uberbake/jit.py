@@ -47,7 +47,7 @@ import os
 import numba
 import numpy as np
 
-__all__ = ["kernel", "sincos", "sincos_block", "uniform"]
+__all__ = ["kernel", "sincos", "sincos_block", "uniform", "zero_non_finite"]
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath=False, boundscheck=False)
 
@@ -148,6 +148,16 @@ def sincos_block(phi, k, sn, cs):
     angles first (scalar), then their sines and cosines here, then sample."""
     for s in range(k):
         sn[s], cs[s] = sincos(phi[s])
+
+
+@kernel
+def zero_non_finite(a):
+    """Every NaN and +-inf of the flat (1-D) array a set to 0, in place (as
+    ``np.nan_to_num(a, copy=False, nan=0, posinf=0, neginf=0)``, in one pass)."""
+    zero = a.dtype.type(0)
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            a[i] = zero
 
 
 # -- counter-based uniforms ---------------------------------------------------------

@@ -669,6 +669,8 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
             continue
         rays += nrays
         K.scatter_add(E, sh, E_var, sel, acc, var if var is not None else _NO_VAR, var is not None)
+    from uberbake.jit import zero_non_finite
+
     for a in (E, sh, E_var):
-        K.zero_non_finite(a.reshape(-1))
+        zero_non_finite(a.reshape(-1))
     return DirectResult(E=E, sh=sh, rays=rays, E_var=E_var)

@@ -793,11 +793,3 @@ def receivers_setup(points, normals, gn, ulp, floor, probe, origins):
         origins[i, 0] = p0 + d0 * e
         origins[i, 1] = p1 + d1 * e
         origins[i, 2] = p2 + d2 * e
-
-
-@kernel
-def zero_non_finite(a):
-    """a (flat float64 view) with every NaN and +-inf set to 0, in place."""
-    for i in range(a.shape[0]):
-        if not np.isfinite(a[i]):
-            a[i] = 0.0

@@ -75,6 +75,7 @@ from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
 from uberbake.bake.gather_kernels import (dense_terms, emissive_hits, footprints, front_hits, gather_rays,
                                           gather_trace)
+from uberbake.jit import zero_non_finite
 from uberbake.threads import ordered_map, work_threads
 from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
@@ -593,7 +594,7 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     st["t_total"] = time.perf_counter() - t_start
     for arr in (emission_E, emission_SH, sky_E, sky_SH, emission_con, sky_con):
         if arr is not None:
-            np.nan_to_num(arr, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+            zero_non_finite(arr.reshape(-1))           # np.nan_to_num in one compiled pass
     hit_fraction = st["hits"] / max(st["traced"], 1)
     return Transport(B=B, ray_w=ray_w, emission_E=emission_E, emission_SH=emission_SH, sky_E=sky_E,
                      sky_SH=sky_SH, n_rays=N, rays_traced=int(st["traced"]), hit_fraction=float(hit_fraction),
