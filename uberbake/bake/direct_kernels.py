@@ -286,6 +286,19 @@ def _next_cell(ix, iy, gb):
 
 
 @kernel
+def _azimuth_block(u, root, g, k, r, ga, gb, U0, PHI, SN, CS):
+    """The pre-pass of the cone and hemisphere samplers for receiver g (row r): U0[s] = sample
+    s's first uniform, (SN[s], CS[s]) = sincos(2 pi u1) of its second (PHI scratch), the
+    sines and cosines in a vectorised loop of their own (``jit.sincos_block``)."""
+    ix, iy = 0, 0
+    for s in range(k):
+        U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
+        ix, iy = _next_cell(ix, iy, gb)
+        PHI[s] = 2.0 * _PI * u1
+    sincos_block(PHI, k, SN, CS)
+
+
+@kernel
 def strata_u(root, sel, k, ga, gb, out):
     """out (m, k, 2) float64: the grid uniforms ``_uv`` gives receivers sel (m,) with k
     samples on a ga x gb grid (for samplers outside these kernels: textured domes)."""
@@ -433,12 +446,7 @@ def emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, 
         nx, ny, nz = normals[g, 0], normals[g, 1], normals[g, 2]
         pr = probe[g]
         eps_r = _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light)
-        ix, iy = 0, 0
-        for s in range(k):
-            U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
-            ix, iy = _next_cell(ix, iy, gb)
-            PHI[s] = 2.0 * _PI * u1
-        sincos_block(PHI, k, SN, CS)
+        _azimuth_block(u, root, g, k, r, ga, gb, U0, PHI, SN, CS)
         for s in range(k):
             tt = U0[s] * omc
             cos_t = 1.0 - tt
@@ -565,12 +573,7 @@ def emit_distant(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp,
         if not pr and a0 * nx + a1 * ny + a2 * nz < away:
             continue
         if not delta:
-            ix, iy = 0, 0
-            for s in range(k):
-                U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
-                ix, iy = _next_cell(ix, iy, gb)
-                PHI[s] = 2.0 * _PI * u1
-            sincos_block(PHI, k, SN, CS)
+            _azimuth_block(u, root, g, k, r, ga, gb, U0, PHI, SN, CS)
         for s in range(k):
             if delta:
                 w0, w1, w2 = a0, a1, a2
@@ -607,12 +610,7 @@ def emit_dome(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
         pr = probe[g]
         ax, ay, az = (0.0, 0.0, 1.0) if pr else (nx, ny, nz)
         (t0, t1, t2), (b0, b1, b2) = _frame(ax, ay, az)
-        ix, iy = 0, 0
-        for s in range(k):
-            U0[s], u1 = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
-            ix, iy = _next_cell(ix, iy, gb)
-            PHI[s] = 2.0 * _PI * u1
-        sincos_block(PHI, k, SN, CS)
+        _azimuth_block(u, root, g, k, r, ga, gb, U0, PHI, SN, CS)
         for s in range(k):
             u0 = U0[s]
             if pr:
