@@ -57,6 +57,7 @@ def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted,
     f_div = max(f, 1e-300)
     g_div = max(1.0 - f, 1e-300)
     U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    Z, R = np.empty(k, np.float32), np.empty(k, np.float32)
     kept = 0
     for i in range(n):
         nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
@@ -83,16 +84,18 @@ def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted,
                 u1 = u_given[i, j, 1]
             PHI[j] = 2.0 * np.pi * u1
         sincos_block(PHI, k, SN, CS)
-        for j in range(k):
+        for j in range(k):                 # the mixture's height and radius, also a loop of its own
             u0 = U0[j]
             if u0 < f:
                 ua = np.float32(min(u0 / f_div, _ONE_MINUS))
-                z = np.float32(math.sqrt(np.float32(1.0) - ua))
-                r = np.float32(math.sqrt(ua))
+                Z[j] = np.float32(math.sqrt(np.float32(1.0) - ua))
+                R[j] = np.float32(math.sqrt(ua))
             else:
                 ua = np.float32(min((u0 - f) / g_div, _ONE_MINUS))
-                z = ua
-                r = np.float32(math.sqrt(max(np.float32(0.0), np.float32(1.0) - ua * ua)))
+                Z[j] = ua
+                R[j] = np.float32(math.sqrt(max(np.float32(0.0), np.float32(1.0) - ua * ua)))
+        for j in range(k):
+            z, r = Z[j], R[j]
             x = r * np.float32(CS[j])
             y = r * np.float32(SN[j])
             dx = x * tx + y * bx + z * nx32
