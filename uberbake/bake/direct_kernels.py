@@ -316,6 +316,7 @@ def emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
     m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     U0, U1, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    XS = np.empty((k, 3))
     c = 0
     for r in range(m):
         g = sel[r]
@@ -338,10 +339,12 @@ def emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
             PHI[s] = _srect_au(st, U0[s])
         if spherical:
             sincos_block(PHI, k, SN, CS)
+            for s in range(k):             # the sample points too, in a loop of their own
+                XS[s, 0], XS[s, 1], XS[s, 2] = _srect_point(px, py, pz, lp, st, SN[s], CS[s], U1[s])
         for s in range(k):
             u0, u1 = U0[s], U1[s]
             if spherical:
-                x0, x1, x2 = _srect_point(px, py, pz, lp, st, SN[s], CS[s], u1)
+                x0, x1, x2 = XS[s, 0], XS[s, 1], XS[s, 2]
                 d0, d1, d2 = x0 - px, x1 - py, x2 - pz
                 dd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
                 q = dd if dd > 0.0 else 1.0
