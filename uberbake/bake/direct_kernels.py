@@ -493,6 +493,7 @@ def emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     r_, ln, jac0 = lp[24], lp[25], lp[26]
     U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    W, DIST, PDF = np.empty((k, 3)), np.empty(k), np.empty(k)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -516,7 +517,7 @@ def emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp
             ix, iy = _next_cell(ix, iy, gb)
             PHI[s] = phi0 + half * (2.0 * u1 - 1.0)
         sincos_block(PHI, k, SN, CS)
-        for s in range(k):
+        for s in range(k):                 # the samples' geometry in a loop of its own (PDF 0: none)
             xl = (U0[s] - 0.5) * ln
             sp, cp = SN[s], CS[s]
             rc, rs = r_ * cp, r_ * sp
@@ -527,25 +528,28 @@ def emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp
             dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             q = dist if dist > 0.0 else 1.0
             w0, w1, w2 = d0 / q, d1 / q, d2 / q
-            if not (dist > 0.0 and _faces(w0, w1, w2, nx, ny, nz, pr)):
-                continue
             nn = math.sqrt(max(cp * cp * lp[18] + 2.0 * cp * sp * lp[19] + sp * sp * lp[20], 0.0))
             inv_nn = 1.0 / (nn if nn > 0 else 1.0)
             n0 = (cp * lp[12] + sp * lp[15]) * inv_nn
             n1 = (cp * lp[13] + sp * lp[16]) * inv_nn
             n2 = (cp * lp[14] + sp * lp[17]) * inv_nn
             cos_l = -(w0 * n0 + w1 * n1 + w2 * n2)
-            if not cos_l > 1e-12:
-                continue
             jac2 = cp * cp * lp[21] - 2.0 * cp * sp * lp[22] + sp * sp * lp[23]
             jac = arc_jac0 * math.sqrt(max(jac2, 0.0))
             area_pdf = 1.0 / jac if jac > 0 else 0.0
-            pdf = area_pdf * dist * dist / cos_l
+            ok = dist > 0.0 and _faces(w0, w1, w2, nx, ny, nz, pr) and cos_l > 1e-12
+            PDF[s] = area_pdf * dist * dist / cos_l if ok else 0.0
+            W[s, 0], W[s, 1], W[s, 2], DIST[s] = w0, w1, w2, dist
+        for s in range(k):
+            pdf = PDF[s]
+            if not pdf > 0.0:
+                continue
+            w0, w1, w2 = W[s, 0], W[s, 1], W[s, 2]
             if check_L:
                 L0, L1, L2 = _radiance(shp, w0, w1, w2)
             else:
                 L0, L1, L2 = shp[0], shp[1], shp[2]
-            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, dist, eps_r,
+            c = _push(c, r, s, w0, w1, w2, pdf, L0, L1, L2, check_L, True, DIST[s], eps_r,
                       ox, oy, oz, nx, ny, nz, pr, k, o32, d32, t32, ri, si, wi, lw, cosp)
     return c
 
