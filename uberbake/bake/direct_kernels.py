@@ -428,6 +428,7 @@ def emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, 
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     R = lp[3]
     U0, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    W, DIST, FACE = np.empty((k, 3)), np.empty(k), np.empty(k, np.bool_)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -450,7 +451,7 @@ def emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, 
         pr = probe[g]
         eps_r = _eps_receiver(px, py, pz, ox, oy, oz, ulp, floor, eps_light)
         _azimuth_block(u, root, g, k, r, ga, gb, U0, PHI, SN, CS)
-        for s in range(k):
+        for s in range(k):                 # the samples' directions and distances first
             tt = U0[s] * omc
             cos_t = 1.0 - tt
             rr = math.sqrt(max(0.0, tt * (2.0 - tt)))
@@ -459,11 +460,14 @@ def emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, 
             w0 = lx * t0 + ly * b0 + cos_t * a0
             w1 = lx * t1 + ly * b1 + cos_t * a1
             w2 = lx * t2 + ly * b2 + cos_t * a2
-            if not _faces(w0, w1, w2, nx, ny, nz, pr):
-                continue
+            FACE[s] = _faces(w0, w1, w2, nx, ny, nz, pr)
             sin2_t = lx ** 2 + ly ** 2
             dist = d * cos_t - math.sqrt(max(0.0, R * R - (d * d) * sin2_t))
-            dist = max(dist, 0.0)
+            W[s, 0], W[s, 1], W[s, 2], DIST[s] = w0, w1, w2, max(dist, 0.0)
+        for s in range(k):
+            if not FACE[s]:
+                continue
+            w0, w1, w2, dist = W[s, 0], W[s, 1], W[s, 2], DIST[s]
             if check_L:
                 L0, L1, L2 = _radiance(shp, w0, w1, w2)
             else:
