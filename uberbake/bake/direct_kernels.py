@@ -228,31 +228,44 @@ def _srect_setup(px, py, pz, lp):
 
 
 @kernel
-def _srect_point(px, py, pz, lp, st, sin_au, cos_au, u1):
-    """Point (3 floats) of the spherical rectangle for uniforms (u0, u1), given sincos of
-    ``_srect_au(st, u0)``."""
-    x0, x1, y0, y1, z0, flip, ga, gb, b0, b1, _ = st
-    fu = (cos_au * b0 - b1) / (sin_au if abs(sin_au) > 1e-300 else 1e-300)
-    cu = math.copysign(1.0 / math.sqrt(fu * fu + b0 * b0), fu)
-    if cu < -_ONE_MINUS_EPS:
-        cu = -_ONE_MINUS_EPS
-    elif cu > _ONE_MINUS_EPS:
-        cu = _ONE_MINUS_EPS
-    xu = -(cu * z0) / math.sqrt(max(1e-300, 1 - cu * cu))
-    if xu < x0:
-        xu = x0
-    elif xu > x1:
-        xu = x1
-    dd = math.sqrt(xu * xu + z0 * z0)
-    h0 = y0 / math.sqrt(dd * dd + y0 * y0)
-    h1 = y1 / math.sqrt(dd * dd + y1 * y1)
-    hv = h0 + u1 * (h1 - h0)
-    hv2 = hv * hv
-    yv = hv * dd / math.sqrt(max(1e-300, 1 - hv2)) if hv2 < 1 - 1e-12 else y1
+def _srect_dirs(px, py, pz, nx, ny, nz, pr, lp, st, SN, CS, U1, k, W0, W1, W2, DD, OK):
+    """The samples s < k of the spherical rectangle seen from receiver p (unit normal n, probe
+    pr), given sincos(``_srect_au(st, u0)``) in (SN[s], CS[s]) and the second uniform U1[s]:
+    unit direction (W0, W1, W2)[s] toward the sample point, its distance DD[s], and OK[s]
+    (the distance is positive and the direction above the horizon, ``_faces``).
+
+    Written so that LLVM vectorises the loop (4 samples per instruction with AVX2): the light's
+    and the receiver's constants are read once before it, the outputs are 1-D arrays, and the
+    branches are conditional expressions over values computed on both sides, not ``if``
+    statements. As a scalar helper called per sample the same arithmetic cost ~31 ns a sample
+    (cornell_box's rect light); here ~10, with the same bits (the same operations in the same
+    order)."""
+    x0, x1, y0, y1, z0, flip, _ga, _gb, b0, b1, _ = st
+    l3, l4, l5, l6, l7, l8, l9, l10, l11 = lp[3], lp[4], lp[5], lp[6], lp[7], lp[8], lp[9], lp[10], lp[11]
     zs = -z0 if flip else z0
-    return (px + xu * lp[3] + yv * lp[6] + zs * lp[9],
-            py + xu * lp[4] + yv * lp[7] + zs * lp[10],
-            pz + xu * lp[5] + yv * lp[8] + zs * lp[11])
+    top = _ONE_MINUS_EPS
+    for s in range(k):
+        sin_au, cos_au, u1 = SN[s], CS[s], U1[s]
+        fu = (cos_au * b0 - b1) / (sin_au if abs(sin_au) > 1e-300 else 1e-300)
+        cu = math.copysign(1.0 / math.sqrt(fu * fu + b0 * b0), fu)
+        cu = -top if cu < -top else (top if cu > top else cu)
+        xu = -(cu * z0) / math.sqrt(max(1e-300, 1 - cu * cu))
+        xu = x0 if xu < x0 else (x1 if xu > x1 else xu)
+        dd = math.sqrt(xu * xu + z0 * z0)
+        h0 = y0 / math.sqrt(dd * dd + y0 * y0)
+        h1 = y1 / math.sqrt(dd * dd + y1 * y1)
+        hv = h0 + u1 * (h1 - h0)
+        hv2 = hv * hv
+        yq = hv * dd / math.sqrt(max(1e-300, 1 - hv2))
+        yv = yq if hv2 < 1 - 1e-12 else y1
+        d0 = (px + xu * l3 + yv * l6 + zs * l9) - px        # the sample point less p
+        d1 = (py + xu * l4 + yv * l7 + zs * l10) - py
+        d2 = (pz + xu * l5 + yv * l8 + zs * l11) - pz
+        dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        q = dist if dist > 0.0 else 1.0
+        w0, w1, w2 = d0 / q, d1 / q, d2 / q
+        W0[s], W1[s], W2[s], DD[s] = w0, w1, w2, dist
+        OK[s] = (dist > 0.0) & (pr | (w0 * nx + w1 * ny + w2 * nz > 0.0))
 
 
 @kernel
@@ -316,7 +329,7 @@ def emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
     m, k = sel.shape[0], u.shape[1]
     check_L = shp[3] != 0.0 or shp[6] != 0.0
     U0, U1, PHI, SN, CS = np.empty(k), np.empty(k), np.empty(k), np.empty(k), np.empty(k)
-    XS = np.empty((k, 3))
+    W0, W1, W2, DD, OK = np.empty(k), np.empty(k), np.empty(k), np.empty(k), np.empty(k, np.bool_)
     c = 0
     for r in range(m):
         g = sel[r]
@@ -337,22 +350,15 @@ def emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ul
             U0[s], U1[s] = _uv(u, root, g, k, r, s, ga, gb, ix, iy)
             ix, iy = _next_cell(ix, iy, gb)
             PHI[s] = _srect_au(st, U0[s])
-        if spherical:
+        if spherical:                      # the samples' directions first, in vectorised loops
             sincos_block(PHI, k, SN, CS)
-            for s in range(k):             # the sample points too, in a loop of their own
-                XS[s, 0], XS[s, 1], XS[s, 2] = _srect_point(px, py, pz, lp, st, SN[s], CS[s], U1[s])
+            _srect_dirs(px, py, pz, nx, ny, nz, pr, lp, st, SN, CS, U1, k, W0, W1, W2, DD, OK)
         for s in range(k):
             u0, u1 = U0[s], U1[s]
             if spherical:
-                x0, x1, x2 = XS[s, 0], XS[s, 1], XS[s, 2]
-                d0, d1, d2 = x0 - px, x1 - py, x2 - pz
-                dd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                q = dd if dd > 0.0 else 1.0
-                w0, w1, w2 = d0 / q, d1 / q, d2 / q
-                if not dd > 0.0:
+                if not OK[s]:
                     continue
-                if not _faces(w0, w1, w2, nx, ny, nz, pr):
-                    continue
+                w0, w1, w2, dd = W0[s], W1[s], W2[s], DD[s]
                 pdf = pdf_s
             else:
                 a, b = u0, u1
