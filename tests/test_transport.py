@@ -419,13 +419,20 @@ def test_dense_terms_kernel_matches_numpy(k):
     np.testing.assert_allclose(out, np.matmul(w.astype(np.float64), Lf), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(con, strata_contrasts(Lf * (k * w[:, 0].astype(np.float64))[..., None], k),
                                rtol=1e-5, atol=1e-5)
-    # one row of L (a constant sky) reads as that row for every ray
+    # one row of L (a constant sky) reads as that row for every ray (its own loop scales the
+    # weight sums by L: the same values up to rounding)
     out1, con1 = np.zeros_like(out), np.zeros_like(con)
     dense_terms(w, rays, L[:1].copy(), blocks, signs, out1, con1)
     out2, con2 = np.zeros_like(out), np.zeros_like(con)
     dense_terms(w, rays, np.ascontiguousarray(np.broadcast_to(L[:1], L.shape)), blocks, signs, out2, con2)
-    np.testing.assert_array_equal(out1, out2)
-    np.testing.assert_array_equal(con1, con2)
+    np.testing.assert_allclose(out1, out2, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(con1, con2, rtol=1e-5, atol=1e-6)
+    Lc = np.zeros((n * k, 3))
+    Lc[rays] = L[0]
+    Lc = Lc.reshape(n, k, 3)
+    np.testing.assert_allclose(out1, np.matmul(w.astype(np.float64), Lc), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(con1, strata_contrasts(Lc * (k * w[:, 0].astype(np.float64))[..., None], k),
+                               rtol=1e-5, atol=1e-5)
 
 
 def test_apply_matches_materialised_matrices(furnace):

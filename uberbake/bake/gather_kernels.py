@@ -272,24 +272,19 @@ def emissive_hits(tri, emis, rays, L):
 
 
 @kernel
-def dense_terms(w, rays, L, blocks, signs, out, con):
-    """Add the gather rays' dense radiance terms (emission at hits, sky at misses) to receivers.
-
-    w : (n, C, k) float32 per-ray operator weights (``gather_rays``); rays : (m,) int64 flat
-    ray indices (receiver * k + ray) that carry radiance, ascending; L : (m, 3) float32 their
-    radiance, or (1, 3): the same radiance for all of them (an untextured sky). blocks : (n_blocks, g) int64 and signs (g,) float64 from
-    ``error.contrast_plan(k)``. Adds ``sum_j w[i, c, j] L_j`` to out (n, C, 3) float64 and the
-    block contrasts of ``k w[i, 0, j] L_j`` (the per-ray irradiance estimates) to con
-    (n, n_blocks, 3) float32 (skipped when con has no blocks).
-    """
+def _dense_terms_one(w, rays, L, blocks, signs, out, con):
+    """``dense_terms`` when every ray carries the same radiance L (1, 3) (an untextured sky):
+    per receiver the sums ``sum_j w[i, c, j]`` and the contrasts of ``k w[i, 0, j]`` are taken
+    once and then scaled by L's three channels, a third of the per-ray work of the general
+    loop. The same values up to rounding (L_ch sum_j w_j against sum_j w_j L_ch)."""
     n, C, k = w.shape
     nb = con.shape[1]
     g = blocks.shape[1] if nb else 0
-    x = np.zeros((k, 3), np.float64)        # the receiver's per-ray estimates (0 elsewhere)
-    loc = np.zeros((C, 3), np.float64)      # its sums, added to out once
+    x = np.zeros(k, np.float64)             # the receiver's k w[i, 0, j] (0 elsewhere)
+    S = np.zeros(C, np.float64)             # its weight sums
+    L0, L1, L2 = np.float64(L[0, 0]), np.float64(L[0, 1]), np.float64(L[0, 2])
     r = 0
     m = rays.shape[0]
-    one = L.shape[0] == 1 and m != 1
     while r < m:
         i = rays[r] // k
         base = i * k
@@ -297,8 +292,56 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
         r0 = r
         while r < m and rays[r] < end:
             j = rays[r] - base
-            lr = 0 if one else r
-            L0, L1, L2 = np.float64(L[lr, 0]), np.float64(L[lr, 1]), np.float64(L[lr, 2])
+            for c in range(C):
+                S[c] += np.float64(w[i, c, j])
+            x[j] = np.float64(w[i, 0, j]) * k
+            r += 1
+        for c in range(C):
+            out[i, c, 0] += S[c] * L0
+            out[i, c, 1] += S[c] * L1
+            out[i, c, 2] += S[c] * L2
+            S[c] = 0.0
+        for b in range(nb):
+            sb = 0.0
+            for t in range(g):
+                sb += signs[t] * x[blocks[b, t]]
+            con[i, b, 0] += np.float32(sb * L0)
+            con[i, b, 1] += np.float32(sb * L1)
+            con[i, b, 2] += np.float32(sb * L2)
+        for q in range(r0, r):                # clear what this receiver set
+            x[rays[q] - base] = 0.0
+
+
+@kernel
+def dense_terms(w, rays, L, blocks, signs, out, con):
+    """Add the gather rays' dense radiance terms (emission at hits, sky at misses) to receivers.
+
+    w : (n, C, k) float32 per-ray operator weights (``gather_rays``); rays : (m,) int64 flat
+    ray indices (receiver * k + ray) that carry radiance, ascending; L : (m, 3) float32 their
+    radiance, or (1, 3): the same radiance for all of them (an untextured sky; summed by
+    ``_dense_terms_one``). blocks : (n_blocks, g) int64 and signs (g,) float64 from
+    ``error.contrast_plan(k)``. Adds ``sum_j w[i, c, j] L_j`` to out (n, C, 3) float64 and the
+    block contrasts of ``k w[i, 0, j] L_j`` (the per-ray irradiance estimates) to con
+    (n, n_blocks, 3) float32 (skipped when con has no blocks).
+    """
+    n, C, k = w.shape
+    nb = con.shape[1]
+    g = blocks.shape[1] if nb else 0
+    m = rays.shape[0]
+    if L.shape[0] == 1 and m != 1:
+        _dense_terms_one(w, rays, L, blocks, signs, out, con)
+        return
+    x = np.zeros((k, 3), np.float64)        # the receiver's per-ray estimates (0 elsewhere)
+    loc = np.zeros((C, 3), np.float64)      # its sums, added to out once
+    r = 0
+    while r < m:
+        i = rays[r] // k
+        base = i * k
+        end = base + k
+        r0 = r
+        while r < m and rays[r] < end:
+            j = rays[r] - base
+            L0, L1, L2 = np.float64(L[r, 0]), np.float64(L[r, 1]), np.float64(L[r, 2])
             for c in range(C):
                 wc = np.float64(w[i, c, j])
                 loc[c, 0] += wc * L0
