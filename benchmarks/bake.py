@@ -206,13 +206,14 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
             state["rays"] += n          # counted, not replayed: outside the ratio
             return out
 
-        def record_rays(self, make):
-            """The gather kernel traces inside its own compiled pass (``gather_kernels.gather_trace``)
-            and hands over, per chunk, how to make its rays again: kept (no per-ray cost to the
-            bake) and replayed, the rays regenerated untimed, as the intersect queries they were."""
+        def record_rays(self, make, query="intersect"):
+            """The gather and shadow kernels trace inside their own compiled passes
+            (``gather_kernels.gather_trace``, ``direct_kernels.shadow_trace``) and hand over, per
+            chunk, how to make its rays again: kept (no per-ray cost to the bake) and replayed,
+            the rays regenerated untimed, as the ``query`` ("intersect" / "occluded") they were."""
             if kern["depth"]:
                 with spill_lock:
-                    records.append((self, "intersect", make, None, kern["name"]))
+                    records.append((self, query, make, None, kern["name"]))
             else:
                 state["rays"] += len(make()[0])
 
@@ -231,7 +232,7 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
         spill.seek(0)
         jobs = []
         for tr, name, n, has_tfar, key in records:
-            if callable(n):               # a fused gather chunk: regenerate its rays (untimed)
+            if callable(n):               # a fused chunk: regenerate its rays (untimed)
                 o, d, far = n()
             else:
                 o = np.fromfile(spill, np.float32, 3 * n).reshape(n, 3)

@@ -92,14 +92,15 @@ def _measure(calls, fn, threads, repeat, clock=time.process_time):
             return orig(self, o, d, tfar)
         return orig, q
 
-    def rays(self, make):                    # the fused gather kernel's rays, regenerated
+    def rays(self, make, query="intersect"):  # the fused kernels' rays, regenerated
         o, d, tfar = make()
-        log.append((self, "intersect", o, d, tfar))
+        log.append((self, query, o, d, tfar))
 
     def run():
+        rngs = [copy.deepcopy(k["rng"]) for _, k in calls]      # (copied before the clock starts)
         t = clock()
-        for a, k in calls:
-            fn(*a, **{**k, "rng": copy.deepcopy(k["rng"]), "threads": threads})
+        for (a, k), rng in zip(calls, rngs):
+            fn(*a, **{**k, "rng": rng, "threads": threads})
         return clock() - t
 
     run()                                            # loads / compiles the kernels

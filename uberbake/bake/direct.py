@@ -510,6 +510,30 @@ def _buffers(n: int):
     return b
 
 
+def _blocked(n: int) -> np.ndarray:
+    """A per-thread (>= n,) bool scratch for ``shadow_trace``'s occlusion answers."""
+    b = getattr(_TLS, "blocked", None)
+    if b is not None and b.shape[0] >= n:
+        return b
+    b = np.empty(max(int(n), 4096), np.bool_)
+    if b.shape[0] <= 4 * CHUNK_RAYS:
+        _TLS.blocked = b
+    return b
+
+
+def _shadow_rays(emit, points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                 has_tfar):
+    """The shadow rays (org, dirs, tfar or None) that ``shadow_trace`` traced for one chunk,
+    made again by the same emit kernel (for a tracer's ``record_rays``: the bake benchmark's
+    raw replay)."""
+    m, k = sel.shape[0], u.shape[1]
+    bufs = (np.empty((m * k, 3), np.float32), np.empty((m * k, 3), np.float32), np.empty(m * k, np.float32),
+            np.empty(m * k, np.int32), np.empty(m * k, np.int32), np.empty((m * k, 3)), np.empty((m * k, 3)),
+            np.empty(m * k))
+    c = emit(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light, *bufs)
+    return bufs[0][:c], bufs[1][:c], (bufs[2][:c] if has_tfar else None)
+
+
 def _sample_textured_dome(light, p, u, normals, probe):
     """Textured dome samples (numpy: importance map + hemisphere mixture, one-sample MIS).
 
@@ -551,6 +575,25 @@ def _shadow_chunk(points, normals, probe, origins, sh_order, job):
     emit, lp, shp, has_tfar, ulp, floor, eps_light, do_var = prep
     m, k = sel.shape[0], u.shape[1]
     bufs = _buffers(m * k)
+    nc = (int(sh_order) + 1) ** 2
+    if emit is not None and getattr(tr, "backend", None) == "embree":
+        # sampling, shadow rays and sums in one compiled call (direct_kernels.shadow_trace)
+        acc = np.zeros((m, 1 + nc, 3))
+        var = np.zeros((m, 3))
+        idx, mode, norm = _plan(int(k))
+        scene = tr._scene.handle if tr.n_triangles else 0
+        c = K.shadow_trace(K.SHAPES.index(light.kind), points, normals, probe, origins, sel, u, root, ga, gb, lp, shp,
+                           ulp, floor, eps_light, *bufs, scene, has_tfar, _blocked(m * k), int(k), int(sh_order),
+                           bool(do_var), idx, mode, norm, acc, var, np.zeros((k, 3)))
+        if c == 0:
+            return None, None, None, 0, None
+        if scene:
+            tr._count(c)
+            record = getattr(tr, "record_rays", None)
+            if record is not None:          # how to make these rays again, for a replay
+                record(partial(_shadow_rays, emit, points, normals, probe, origins, sel, u, root, ga, gb, lp, shp,
+                               ulp, floor, eps_light, has_tfar), "occluded")
+        return sel, acc, (var if do_var else None), int(c), None
     if emit is not None:
         c = emit(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light, *bufs)
     else:
@@ -564,7 +607,6 @@ def _shadow_chunk(points, normals, probe, origins, sh_order, job):
         return None, None, None, 0, None
     o32, d32, t32, ri, si, wi_, lw, cosp = bufs
     blocked = tr.occluded(o32[:c], d32[:c], t32[:c] if has_tfar else None)
-    nc = (int(sh_order) + 1) ** 2
     acc = np.zeros((m, 1 + nc, 3))
     var = np.zeros((m, 3))
     idx, mode, norm = _plan(int(k))

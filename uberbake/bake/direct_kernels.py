@@ -40,6 +40,7 @@ import math
 
 import numpy as np
 
+from uberbake.embree import occluded_rays
 from uberbake.jit import kernel, sincos_block, uniform
 
 _PI = math.pi
@@ -756,6 +757,52 @@ def accumulate(nrays, blocked, ri, si, wi, lw, cosp, k, sh_order, do_var, idx, m
             xb[s, 2] = l2 * (cp * k)
     if cur >= 0 and do_var:
         _finish_var(var, cur, xb, k, idx, mode, norm)
+
+
+# emit kernels by shape id (``shadow_trace``'s first argument; ``direct._SHAPE_ID``)
+SHAPES = ("rect", "disk", "sphere", "cylinder", "distant", "dome")
+_FAR1 = np.full(1, np.float32(_TFAR_INF), np.float32)
+
+
+@kernel
+def shadow_trace(shape, points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                 o32, d32, t32, ri, si, wi, lw, cosp, scene, has_tfar, blocked, k, sh_order, do_var, idx, mode,
+                 norm, acc, var, xb):
+    """One receiver chunk of one light in one compiled call: ``emit_<SHAPES[shape]>``, the
+    shadow rays through Embree (``embree.occluded_rays``; scene 0: nothing blocks) and
+    ``accumulate``, with no Python between them (each chunk then holds the GIL only to be
+    submitted and summed). Arguments as those kernels; blocked (>= m k,) bool scratch.
+    Returns the number of rays. The results are those of the three calls made one by one."""
+    if shape == 0:
+        c = emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                      o32, d32, t32, ri, si, wi, lw, cosp)
+    elif shape == 1:
+        c = emit_disk(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                      o32, d32, t32, ri, si, wi, lw, cosp)
+    elif shape == 2:
+        c = emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                        o32, d32, t32, ri, si, wi, lw, cosp)
+    elif shape == 3:
+        c = emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                          o32, d32, t32, ri, si, wi, lw, cosp)
+    elif shape == 4:
+        c = emit_distant(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                         o32, d32, t32, ri, si, wi, lw, cosp)
+    else:
+        c = emit_dome(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
+                      o32, d32, t32, ri, si, wi, lw, cosp)
+    if c == 0:
+        return 0
+    if scene != 0:
+        if has_tfar:
+            occluded_rays(scene, o32[:c], d32[:c], t32[:c], 1, blocked[:c])
+        else:
+            occluded_rays(scene, o32[:c], d32[:c], _FAR1, 0, blocked[:c])
+    else:
+        for i in range(c):
+            blocked[i] = False
+    accumulate(c, blocked, ri, si, wi, lw, cosp, k, sh_order, do_var, idx, mode, norm, acc, var, xb)
+    return c
 
 
 @kernel
