@@ -7,9 +7,11 @@ a fresh subprocess runs ``bake_stage`` and reports:
 * the bake's own ray throughput against raw Embree on the same scene and the same rays:
   every ``RayTracer.intersect`` / ``occluded`` call of the bake is **replayed** through
   the same tracer with the same float32 rays (its BVH already built, so the raw figure is
-  if anything flattering to Embree). Calls inside the ray kernels are recorded to a spill
-  file and replayed after the kernel returns, on the same number of threads as the
-  kernels (``raytrace.ordered_map``; an inline replay would overlap their work); calls
+  if anything flattering to Embree). The fused gather and shadow chunks hand over how to
+  make their rays again (``record_rays``); other calls inside the ray kernels are recorded
+  to a spill file; both are replayed after the kernel returns, on the same number of
+  threads as the kernels (``raytrace.ordered_map``; an inline replay would overlap their
+  work); calls
   outside them are only counted (they are not in the ratio; replaying them doubled the
   run of a level with doors).
   Definitions:
