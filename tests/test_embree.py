@@ -138,3 +138,55 @@ def test_kernel_cache_stamp_covers_every_kernel_module(tmp_path):
     assert run() == ["False"] and fake.exists()            # same sources: kept
     (copy / "embree.py").write_text((copy / "embree.py").read_text() + "\n# changed\n")
     assert run() == ["True"] and not fake.exists()         # a callee's module changed: dropped
+
+
+@pytest.mark.parametrize("stage", ["cornell_box.usda", "two_rooms.usda"])
+def test_fused_shadow_chunks_match_separate_calls(stage):
+    """direct_light's chunks in one compiled call (embree backend: ``direct_kernels.shadow_trace``)
+    give E, SH and the variance to the bit of the separate emit / ``occluded`` / accumulate calls
+    (embreex backend), and the rays a tracer's ``record_rays`` makes again are the ones traced."""
+    if not embree.available():
+        pytest.skip("compiled Embree path unavailable")
+    from uberbake.bake.direct import direct_light
+    from uberbake.usd_io.read import read_stage
+
+    s = read_stage(str(STAGES / stage))
+    tv = np.asarray(s.tri_vertices, np.float64)
+    rng = np.random.default_rng(2)
+    pick = rng.integers(0, len(tv), 2000)
+    w = rng.dirichlet([1.0, 1.0, 1.0], len(pick))
+    p = np.einsum("nk,nkj->nj", w, tv[pick])
+    nrm = np.cross(tv[pick, 1] - tv[pick, 0], tv[pick, 2] - tv[pick, 0])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    ids = [i for i, L in enumerate(s.lights) if L.kind != "dome"]
+    assert ids
+    a = RayTracer(s.tri_vertices, backend="embree")
+    b = RayTracer(s.tri_vertices, backend="embreex")
+    made, traced = [], []
+    a.record_rays = lambda make, query="intersect": made.append((query, make))
+    plain = b.occluded
+
+    def occluded(o, d, tfar=None):
+        traced.append((np.array(o), np.array(d), None if tfar is None else np.array(tfar)))
+        return plain(o, d, tfar)
+    b.occluded = occluded
+    kw = dict(n_samples=16, sh_order=1, threads=1)
+    ra = direct_light(s.lights, ids, a, p, nrm, np.full(len(p), -1), rng=np.random.default_rng(3), **kw)
+    rb = direct_light(s.lights, ids, b, p, nrm, np.full(len(p), -1), rng=np.random.default_rng(3), **kw)
+    assert ra.rays == rb.rays > 0 and a.rays_traced == b.rays_traced == ra.rays
+    np.testing.assert_array_equal(ra.E, rb.E)
+    np.testing.assert_array_equal(ra.sh, rb.sh)
+    np.testing.assert_array_equal(ra.E_var, rb.E_var)
+    assert ra.E.sum() > 0
+    assert [q for q, _ in made] == ["occluded"] * len(traced)
+    for (_, make), (o, d, far) in zip(made, traced):
+        o2, d2, far2 = make()
+        np.testing.assert_array_equal(o2, o)
+        np.testing.assert_array_equal(d2, d)
+        assert (far2 is None) == (far is None)
+        if far is not None:
+            np.testing.assert_array_equal(far2, far)
+    # and on two threads the sums are the same (chunks summed in chunk order)
+    rc = direct_light(s.lights, ids, a, p, nrm, np.full(len(p), -1), rng=np.random.default_rng(3),
+                      **{**kw, "threads": 2})
+    np.testing.assert_array_equal(rc.E, ra.E)
