@@ -626,7 +626,10 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
 
     lights : the scene's Light records; light_ids : which of them to sum.
     tracer : RayTracer of the shadow-casting scene (used unless shadow_tracers has
-        an entry for the light id: a tracer built with that light's shadow_link).
+        an entry for the light id: a tracer built with that light's shadow_link). With its
+        ``embree`` backend each chunk traces inside ``direct_kernels.shadow_trace``; a tracer
+        with a ``record_rays(make, query)`` method is handed, per such chunk, a ``make() ->
+        (org, dirs, tfar or None)`` that makes its shadow rays again, and ``"occluded"``.
     points : (n, 3) float world receivers; normals : (n, 3) float unit shading
         normals (rows of zeros = probe receivers: whole sphere, no horizon, E = 0).
     receiver_mesh : (n,) int mesh index of each receiver for light_link (-1 = none:

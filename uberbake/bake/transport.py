@@ -405,9 +405,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     tracer : raytrace.RayTracer over ``scene.tri_vertices`` (global triangle ids). With its
         ``embree`` backend the chunks trace inside ``gather_kernels.gather_trace`` (one
         compiled pass per sub-batch); any other tracer is called through ``intersect``. A
-        tracer with a ``record_rays(make)`` method is handed, per chunk of the fused pass, a
-        ``make() -> (org, dirs, tfar)`` that regenerates exactly the rays it traced (the
-        bake benchmark's raw replay).
+        tracer with a ``record_rays(make, query="intersect")`` method is handed, per chunk of
+        the fused pass, a ``make() -> (org, dirs, tfar)`` that regenerates exactly the rays it
+        traced (the bake benchmark's raw replay; ``direct_light`` passes query "occluded").
     scene : BakeScene (``tri_material`` / ``materials`` give the hit emission).
     atlas, texels : receivers.Atlas / receivers.Texels (the operator's columns).
     receivers_pos : (n, 3) float world positions.
