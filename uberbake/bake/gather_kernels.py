@@ -133,6 +133,14 @@ def gather_rays(root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted,
     return kept
 
 
+@kernel(inline="always")
+def _floor_int(x):
+    """floor(x) as an int64 for a finite float32 x of moderate size (the footprint's clamped
+    pixel coordinates), inline: ``math.floor`` on a float32 is a call to libm's floorf."""
+    i = np.int64(x)                       # truncates toward zero
+    return i - 1 if np.float32(i) > x else i
+
+
 @kernel
 def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
     """Bilinear texel taps of hits (``transport.TexelLookup`` rules).
@@ -166,13 +174,13 @@ def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
         uu, vv = u[r], v[r]
         gx = min(max(ftab[t, 0] + uu * ftab[t, 2] + vv * ftab[t, 4], -half), ftab[t, 6])
         gy = min(max(ftab[t, 1] + uu * ftab[t, 3] + vv * ftab[t, 5], -half), ftab[t, 7])
-        x0 = math.floor(gx)
-        y0 = math.floor(gy)
+        x0 = _floor_int(gx)
+        y0 = _floor_int(gy)
         fx = gx - np.float32(x0)
         fy = gy - np.float32(y0)
         base = itab[t, 4]
         st = itab[t, 5]
-        idx = base + (int(y0) + 1) * st + (int(x0) + 1)
+        idx = base + (y0 + 1) * st + (x0 + 1)
         c0, c1, c2, c3 = flat[idx], flat[idx + 1], flat[idx + st], flat[idx + st + 1]
         gx1 = one - fx
         gy1 = one - fy
