@@ -210,8 +210,8 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
 
         def record_rays(self, make, query="intersect"):
             """The gather and shadow kernels trace inside their own compiled passes
-            (``gather_kernels.gather_trace``, ``direct_kernels.shadow_trace``) and hand over, per
-            chunk, how to make its rays again: kept (no per-ray cost to the bake) and replayed,
+            (``gather_kernels.gather_trace``, ``direct_kernels.occlude_accumulate``) and hand
+            over, per chunk, how to make its rays again: kept (no per-ray cost to the bake) and replayed,
             the rays regenerated untimed, as the ``query`` ("intersect" / "occluded") they were."""
             if kern["depth"]:
                 with spill_lock:

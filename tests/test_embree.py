@@ -142,9 +142,10 @@ def test_kernel_cache_stamp_covers_every_kernel_module(tmp_path):
 
 @pytest.mark.parametrize("stage", ["cornell_box.usda", "two_rooms.usda"])
 def test_fused_shadow_chunks_match_separate_calls(stage):
-    """direct_light's chunks in one compiled call (embree backend: ``direct_kernels.shadow_trace``)
-    give E, SH and the variance to the bit of the separate emit / ``occluded`` / accumulate calls
-    (embreex backend), and the rays a tracer's ``record_rays`` makes again are the ones traced."""
+    """direct_light's chunks with the trace and the sums in one compiled call (embree backend:
+    ``direct_kernels.occlude_accumulate``) give E, SH and the variance to the bit of the separate
+    ``RayTracer.occluded`` / accumulate calls (embreex backend), and the rays a tracer's
+    ``record_rays`` makes again are the ones traced."""
     if not embree.available():
         pytest.skip("compiled Embree path unavailable")
     from uberbake.bake.direct import direct_light

@@ -511,7 +511,7 @@ def _buffers(n: int):
 
 
 def _blocked(n: int) -> np.ndarray:
-    """A per-thread (>= n,) bool scratch for ``shadow_trace``'s occlusion answers."""
+    """A per-thread (>= n,) bool scratch for ``occlude_accumulate``'s occlusion answers."""
     b = getattr(_TLS, "blocked", None)
     if b is not None and b.shape[0] >= n:
         return b
@@ -523,7 +523,7 @@ def _blocked(n: int) -> np.ndarray:
 
 def _shadow_rays(emit, points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
                  has_tfar):
-    """The shadow rays (org, dirs, tfar or None) that ``shadow_trace`` traced for one chunk,
+    """The shadow rays (org, dirs, tfar or None) that ``occlude_accumulate`` traced for one chunk,
     made again by the same emit kernel (for a tracer's ``record_rays``: the bake benchmark's
     raw replay)."""
     m, k = sel.shape[0], u.shape[1]
@@ -577,16 +577,17 @@ def _shadow_chunk(points, normals, probe, origins, sh_order, job):
     bufs = _buffers(m * k)
     nc = (int(sh_order) + 1) ** 2
     if emit is not None and getattr(tr, "backend", None) == "embree":
-        # sampling, shadow rays and sums in one compiled call (direct_kernels.shadow_trace)
+        # sampling, then the shadow rays and the sums in one compiled call (no Python between)
+        c = emit(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light, *bufs)
+        if c == 0:
+            return None, None, None, 0, None
         acc = np.zeros((m, 1 + nc, 3))
         var = np.zeros((m, 3))
         idx, mode, norm = _plan(int(k))
         scene = tr._scene.handle if tr.n_triangles else 0
-        c = K.shadow_trace(K.SHAPES.index(light.kind), points, normals, probe, origins, sel, u, root, ga, gb, lp, shp,
-                           ulp, floor, eps_light, *bufs, scene, has_tfar, _blocked(m * k), int(k), int(sh_order),
-                           bool(do_var), idx, mode, norm, acc, var, np.zeros((k, 3)))
-        if c == 0:
-            return None, None, None, 0, None
+        o32, d32, t32, ri, si, wi_, lw, cosp = bufs
+        K.occlude_accumulate(c, o32, d32, t32, scene, has_tfar, _blocked(c), ri, si, wi_, lw, cosp, int(k),
+                             int(sh_order), bool(do_var), idx, mode, norm, acc, var, np.zeros((k, 3)))
         if scene:
             tr._count(c)
             record = getattr(tr, "record_rays", None)
@@ -627,7 +628,7 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
     lights : the scene's Light records; light_ids : which of them to sum.
     tracer : RayTracer of the shadow-casting scene (used unless shadow_tracers has
         an entry for the light id: a tracer built with that light's shadow_link). With its
-        ``embree`` backend each chunk traces inside ``direct_kernels.shadow_trace``; a tracer
+        ``embree`` backend each chunk traces in ``direct_kernels.occlude_accumulate``; a tracer
         with a ``record_rays(make, query)`` method is handed, per such chunk, a ``make() ->
         (org, dirs, tfar or None)`` that makes its shadow rays again, and ``"occluded"``.
     points : (n, 3) float world receivers; normals : (n, 3) float unit shading

@@ -759,40 +759,17 @@ def accumulate(nrays, blocked, ri, si, wi, lw, cosp, k, sh_order, do_var, idx, m
         _finish_var(var, cur, xb, k, idx, mode, norm)
 
 
-# emit kernels by shape id (``shadow_trace``'s first argument; ``direct._SHAPE_ID``)
-SHAPES = ("rect", "disk", "sphere", "cylinder", "distant", "dome")
 _FAR1 = np.full(1, np.float32(_TFAR_INF), np.float32)
 
 
 @kernel
-def shadow_trace(shape, points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
-                 o32, d32, t32, ri, si, wi, lw, cosp, scene, has_tfar, blocked, k, sh_order, do_var, idx, mode,
-                 norm, acc, var, xb):
-    """One receiver chunk of one light in one compiled call: ``emit_<SHAPES[shape]>``, the
-    shadow rays through Embree (``embree.occluded_rays``; scene 0: nothing blocks) and
-    ``accumulate``, with no Python between them (each chunk then holds the GIL only to be
-    submitted and summed). Arguments as those kernels; blocked (>= m k,) bool scratch.
-    Returns the number of rays. The results are those of the three calls made one by one."""
-    if shape == 0:
-        c = emit_rect(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
-                      o32, d32, t32, ri, si, wi, lw, cosp)
-    elif shape == 1:
-        c = emit_disk(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
-                      o32, d32, t32, ri, si, wi, lw, cosp)
-    elif shape == 2:
-        c = emit_sphere(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
-                        o32, d32, t32, ri, si, wi, lw, cosp)
-    elif shape == 3:
-        c = emit_cylinder(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
-                          o32, d32, t32, ri, si, wi, lw, cosp)
-    elif shape == 4:
-        c = emit_distant(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
-                         o32, d32, t32, ri, si, wi, lw, cosp)
-    else:
-        c = emit_dome(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light,
-                      o32, d32, t32, ri, si, wi, lw, cosp)
-    if c == 0:
-        return 0
+def occlude_accumulate(c, o32, d32, t32, scene, has_tfar, blocked, ri, si, wi, lw, cosp, k, sh_order, do_var,
+                       idx, mode, norm, acc, var, xb):
+    """The c shadow rays an emit kernel wrote, through Embree (``embree.occluded_rays``; scene 0:
+    nothing blocks), then ``accumulate``, in one compiled call: with the compiled Embree path a
+    chunk is two calls (emit, this), with no Python between the trace and the sums. Arguments
+    as those kernels; blocked (>= c,) bool scratch; has_tfar: the rays end at t32 (else they
+    are unbounded). The result is that of ``RayTracer.occluded`` then ``accumulate``."""
     if scene != 0:
         if has_tfar:
             occluded_rays(scene, o32[:c], d32[:c], t32[:c], 1, blocked[:c])
@@ -802,7 +779,6 @@ def shadow_trace(shape, points, normals, probe, origins, sel, u, root, ga, gb, l
         for i in range(c):
             blocked[i] = False
     accumulate(c, blocked, ri, si, wi, lw, cosp, k, sh_order, do_var, idx, mode, norm, acc, var, xb)
-    return c
 
 
 @kernel
