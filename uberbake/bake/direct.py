@@ -494,6 +494,12 @@ _TLS = threading.local()
 _NO_VAR = np.zeros((0, 3))
 
 
+def _new_buffers(n: int):
+    """Fresh ray buffers of n rows, in the emit kernels' layout (``_buffers``)."""
+    return (np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.float32),
+            np.empty(n, np.int32), np.empty(n, np.int32), np.empty((n, 3)), np.empty((n, 3)), np.empty(n))
+
+
 def _buffers(n: int):
     """Per-thread ray buffers of at least n rows: o32, d32 (n, 3) float32, t32 (n,) float32,
     ri, si (n,) int32, wi, lw (n, 3) float64, cosp (n,) float64. A chunk uses them only
@@ -502,9 +508,7 @@ def _buffers(n: int):
     if b is not None and b[0].shape[0] >= n:
         return b
     size = max(int(n), 4096)
-    b = (np.empty((size, 3), np.float32), np.empty((size, 3), np.float32), np.empty(size, np.float32),
-         np.empty(size, np.int32), np.empty(size, np.int32), np.empty((size, 3)), np.empty((size, 3)),
-         np.empty(size))
+    b = _new_buffers(size)
     if size <= 4 * CHUNK_RAYS:                   # keep the usual sizes for the next chunk
         _TLS.bufs = b
     return b
@@ -526,10 +530,7 @@ def _shadow_rays(emit, points, normals, probe, origins, sel, u, root, ga, gb, lp
     """The shadow rays (org, dirs, tfar or None) that ``occlude_accumulate`` traced for one chunk,
     made again by the same emit kernel (for a tracer's ``record_rays``: the bake benchmark's
     raw replay)."""
-    m, k = sel.shape[0], u.shape[1]
-    bufs = (np.empty((m * k, 3), np.float32), np.empty((m * k, 3), np.float32), np.empty(m * k, np.float32),
-            np.empty(m * k, np.int32), np.empty(m * k, np.int32), np.empty((m * k, 3)), np.empty((m * k, 3)),
-            np.empty(m * k))
+    bufs = _new_buffers(sel.shape[0] * u.shape[1])
     c = emit(points, normals, probe, origins, sel, u, root, ga, gb, lp, shp, ulp, floor, eps_light, *bufs)
     return bufs[0][:c], bufs[1][:c], (bufs[2][:c] if has_tfar else None)
 
