@@ -10,6 +10,8 @@ Run the throughput benchmark with ``python tests/test_transport.py [R] [n_rays]`
 from __future__ import annotations
 
 import dataclasses
+import mmap
+import pickle
 import sys
 import time
 
@@ -259,6 +261,46 @@ def test_determinism_and_chunk_independence():
     np.testing.assert_array_equal(a.ray_w, b.ray_w)
     assert a.nbytes == a.B.data.nbytes + a.B.indices.nbytes + a.B.indptr.nbytes + a.ray_w.nbytes + \
         a.emission_E.nbytes * 2 + a.emission_SH.nbytes * 2
+
+
+def _on_own_mapping(a) -> bool:
+    """Whether array ``a`` views memory of an ``mmap`` (``uberbake.buffers.empty``)."""
+    while isinstance(a, np.ndarray):
+        a = a.base
+    return isinstance(a, memoryview) and isinstance(a.obj, mmap.mmap)
+
+
+def test_operator_on_small_pages_gives_identical_bits(monkeypatch):
+    """The operator's buffers on their own 4 KiB-page mappings (``uberbake.buffers``; here for
+    every size) hold the same bits as on numpy's memory, and stay valid after the call."""
+    from uberbake import buffers
+
+    scene, atlas, texels = make_box(6, missing=(CEILING,))
+    a = bake(scene, atlas, texels, 32, seed=3, chunk_receivers=256, threads=2)
+    monkeypatch.setattr(buffers, "SMALL_PAGES_MIN", 0)
+    b = bake(scene, atlas, texels, 32, seed=3, chunk_receivers=256, threads=2)
+    assert _on_own_mapping(b.B.data) and _on_own_mapping(b.ray_w) and not _on_own_mapping(a.B.data)
+    for x, y in ((a.B.data, b.B.data), (a.B.indices, b.B.indices), (a.ray_w, b.ray_w)):
+        np.testing.assert_array_equal(x, y)
+    for mx, my in zip((a.E,) + a.SH, (b.E,) + b.SH):
+        assert (mx != my).nnz == 0
+
+
+def test_small_page_buffers(monkeypatch):
+    from uberbake import buffers
+
+    a = buffers.empty((1 << 20, 3), np.float32)                 # 12 MiB: its own mapping
+    assert a.shape == (1 << 20, 3) and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable
+    assert _on_own_mapping(a)
+    a[:] = np.arange(3, dtype=np.float32)
+    v = a[10:20, 1]
+    del a
+    np.testing.assert_array_equal(v, np.ones(10, np.float32))      # a view keeps the mapping alive
+    assert pickle.loads(pickle.dumps(v)).tolist() == [1.0] * 10
+    assert buffers.empty(7, np.int64).shape == (7,) and buffers.empty((0, 4), np.int32).size == 0
+    assert not _on_own_mapping(buffers.empty((1000,), np.float64))          # small: np.empty
+    monkeypatch.setenv("UBERBAKE_HUGEPAGES", "1")
+    assert not _on_own_mapping(buffers.empty((1 << 20, 3), np.float32))            # numpy's own
 
 
 @pytest.mark.parametrize("threads", [2, 3])

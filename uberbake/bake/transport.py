@@ -71,6 +71,7 @@ from functools import cached_property, partial
 import numpy as np
 import scipy.sparse as sp
 
+from uberbake import buffers
 from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
 from uberbake.bake.gather_kernels import (dense_terms, emissive_hits, footprints, front_hits, gather_rays,
@@ -471,9 +472,10 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
 
     n_all = n * N
     big = n_all * 4 >= 2**31
-    taps = np.empty((n_all, 4), np.int64 if big else np.int32)
-    tap_w = np.empty((n_all, 4), np.float32)
-    ray_w = np.empty((n, C, N), np.float32)
+    # the operator: written once by the gather kernel, then streamed by the bounces (small pages)
+    taps = buffers.empty((n_all, 4), np.int64 if big else np.int32)
+    tap_w = buffers.empty((n_all, 4), np.float32)
+    ray_w = buffers.empty((n, C, N), np.float32)
     emission_E = np.zeros((n, 3))
     emission_SH = np.zeros((n, nc, 3))
     sky_E = np.zeros((n, 3))

@@ -1,0 +1,43 @@
+"""Large write-once buffers on small pages.
+
+numpy asks Linux for transparent huge pages (``madvise(MADV_HUGEPAGE)``) on every array of
+4 MiB or more. Where the kernel must find and clear a fresh 2 MiB page on the first write,
+that first touch can cost several times what 4 KiB pages cost: on the Firecracker VMs this
+project is built and tested on, writing a fresh 457 MB buffer took 0.7-1.2 s on huge pages
+against 0.19-0.24 s on small ones (``docs/transport.md``, "Buffers"). On bare metal the
+difference goes the other way, but by ~0.1 s per 457 MB.
+
+The bake's largest allocation is the transport operator (``transport.build_transport``:
+52 bytes per gather ray, written once by the gather kernel, then only streamed through in
+order by the bounces), which gains nothing from huge pages: :func:`empty` gives it private
+anonymous memory on 4 KiB pages. ``UBERBAKE_HUGEPAGES=1`` restores numpy's behaviour.
+"""
+from __future__ import annotations
+
+import mmap
+import os
+
+import numpy as np
+
+__all__ = ["empty", "SMALL_PAGES_MIN"]
+
+SMALL_PAGES_MIN = 1 << 22     # numpy's own huge-page threshold: smaller arrays stay np.empty
+
+
+def _use_small_pages() -> bool:
+    return os.environ.get("UBERBAKE_HUGEPAGES", "").strip() not in ("1", "true", "yes") and \
+        hasattr(mmap, "MAP_PRIVATE") and hasattr(mmap, "MAP_ANONYMOUS")
+
+
+def empty(shape, dtype) -> np.ndarray:
+    """``np.empty(shape, dtype)`` (C order, writable, uninitialised contents), on 4 KiB pages of
+    its own mapping when it is ``SMALL_PAGES_MIN`` bytes or more (returned to the system when
+    the last view of it goes). Elsewhere (no ``MAP_PRIVATE``, or ``UBERBAKE_HUGEPAGES=1``) it
+    is ``np.empty``."""
+    dt = np.dtype(dtype)
+    shape = (int(shape),) if np.ndim(shape) == 0 else tuple(int(s) for s in shape)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if nbytes < SMALL_PAGES_MIN or not _use_small_pages():
+        return np.empty(shape, dt)
+    m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    return np.frombuffer(m, dt).reshape(shape)
