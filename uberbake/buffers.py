@@ -4,8 +4,9 @@ numpy asks Linux for transparent huge pages (``madvise(MADV_HUGEPAGE)``) on ever
 4 MiB or more. Where the kernel must find and clear a fresh 2 MiB page on the first write,
 that first touch can cost several times what 4 KiB pages cost: on the Firecracker VMs this
 project is built and tested on, writing a fresh 457 MB buffer took 0.7-1.2 s on huge pages
-against 0.19-0.24 s on small ones (``docs/transport.md``, "Buffers"). On bare metal the
-difference goes the other way, but by ~0.1 s per 457 MB.
+against 0.19-0.24 s on small ones, each in a fresh process (``docs/transport.md``, "Buffers").
+Huge pages win only when some are at hand already (right after another process freed them:
+~0.07 s), which a bake's one large allocation rarely meets.
 
 The bake's largest allocation is the transport operator (``transport.build_transport``:
 52 bytes per gather ray, written once by the gather kernel, then only streamed through in
