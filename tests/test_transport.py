@@ -289,8 +289,8 @@ def test_operator_on_small_pages_gives_identical_bits(monkeypatch):
 def test_small_page_buffers(monkeypatch):
     from uberbake import buffers
 
-    a = buffers.empty((1 << 20, 3), np.float32)                 # 12 MiB: its own mapping
-    assert a.shape == (1 << 20, 3) and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable
+    a = buffers.empty((1 << 22, 3), np.float32)                 # 48 MiB: its own mapping
+    assert a.shape == (1 << 22, 3) and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable
     assert _on_own_mapping(a)
     a[:] = np.arange(3, dtype=np.float32)
     v = a[10:20, 1]
@@ -298,9 +298,9 @@ def test_small_page_buffers(monkeypatch):
     np.testing.assert_array_equal(v, np.ones(10, np.float32))      # a view keeps the mapping alive
     assert pickle.loads(pickle.dumps(v)).tolist() == [1.0] * 10
     assert buffers.empty(7, np.int64).shape == (7,) and buffers.empty((0, 4), np.int32).size == 0
-    assert not _on_own_mapping(buffers.empty((1000,), np.float64))          # small: np.empty
+    assert not _on_own_mapping(buffers.empty((1 << 20, 3), np.float64))     # 24 MiB: np.empty
     monkeypatch.setenv("UBERBAKE_HUGEPAGES", "1")
-    assert not _on_own_mapping(buffers.empty((1 << 20, 3), np.float32))            # numpy's own
+    assert not _on_own_mapping(buffers.empty((1 << 22, 3), np.float32))            # numpy's own
 
 
 @pytest.mark.parametrize("threads", [2, 3])

@@ -10,8 +10,10 @@ Huge pages win only when some are at hand already (right after another process f
 
 The bake's largest allocation is the transport operator (``transport.build_transport``:
 52 bytes per gather ray, written once by the gather kernel, then only streamed through in
-order by the bounces), which gains nothing from huge pages: :func:`empty` gives it private
-anonymous memory on 4 KiB pages. ``UBERBAKE_HUGEPAGES=1`` restores numpy's behaviour.
+order by the bounces), which gains nothing from huge pages: :func:`empty` gives its arrays of
+32 MiB or more private anonymous memory on 4 KiB pages (smaller ones are reused from malloc's
+heap, already touched, and stay ``np.empty``). ``UBERBAKE_HUGEPAGES=1`` restores numpy's
+behaviour.
 """
 from __future__ import annotations
 
@@ -22,7 +24,10 @@ import numpy as np
 
 __all__ = ["empty", "SMALL_PAGES_MIN"]
 
-SMALL_PAGES_MIN = 1 << 22     # numpy's own huge-page threshold: smaller arrays stay np.empty
+# glibc serves allocations below its largest mmap threshold (32 MiB on 64-bit) from its heap once
+# one of that size has been freed, so repeated ones reuse memory already touched; from 32 MiB up
+# every allocation is a fresh mapping whose first writes fault, and only those go to small pages
+SMALL_PAGES_MIN = 32 << 20
 
 
 def _use_small_pages() -> bool:
