@@ -263,6 +263,37 @@ def test_determinism_and_chunk_independence():
         a.emission_E.nbytes * 2 + a.emission_SH.nbytes * 2
 
 
+@pytest.mark.parametrize("sh_order", [1, 2])
+def test_constant_sky_summed_in_the_fused_pass_matches_per_chunk(sh_order):
+    """Under a constant sky the compiled Embree path sums the escaping rays inside
+    ``gather_trace``, per sub-batch; the embreex path sums them per chunk: same bits, for any
+    chunking, and the same values as the general per-ray formulation to rounding."""
+    from uberbake import embree
+    from uberbake.bake.direct import ConstantSky
+
+    if not embree.available():
+        pytest.skip("compiled Embree path unavailable")
+    scene, atlas, texels = make_box(6, missing=(CEILING, 2))            # two open faces
+    sky = ConstantSky([0.3, 0.5, 0.2])
+    runs = []
+    for backend, chunk in (("embree", 256), ("embree", 100000), ("embreex", 256)):
+        tracer = RayTracer(scene.tri_vertices, diagonal=scene.diagonal, backend=backend)
+        runs.append(build_transport(tracer, scene, atlas, texels, texels.position, texels.normal, texels.geo_normal,
+                                    n_rays=36, rng=np.random.default_rng(4), sky=sky, sh_order=sh_order,
+                                    chunk_receivers=chunk))
+    a = runs[0]
+    assert a.stats["escaped"] > 0 and (a.sky_E > 0).all(axis=1).sum() > 0
+    for b in runs[1:]:
+        for name in ("sky_E", "sky_SH", "sky_contrast", "ray_w"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        np.testing.assert_array_equal(a.B.data, b.B.data)
+    per_ray = lambda d: np.broadcast_to(sky.radiance, d.shape).copy()     # a plain function: per-ray L
+    c = bake(scene, atlas, texels, 36, seed=4, sky=per_ray, sh_order=sh_order)
+    np.testing.assert_allclose(c.sky_E, a.sky_E, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(c.sky_SH, a.sky_SH, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(c.sky_contrast, a.sky_contrast, rtol=1e-5, atol=1e-6)
+
+
 def _on_own_mapping(a) -> bool:
     """Whether array ``a`` views memory of an ``mmap`` (``uberbake.buffers.empty``)."""
     while isinstance(a, np.ndarray):

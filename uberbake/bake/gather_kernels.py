@@ -21,7 +21,7 @@ from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
 from uberbake.embree import intersect_rays
 from uberbake.jit import kernel, sincos_block, uniform
 
-__all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms"]
+__all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms", "sky_terms_constant", "status_counts"]
 
 _FAR = np.float32(np.finfo(np.float32).max / 4)
 _C00, _C1 = np.float32(Y00), np.float32(Y1)
@@ -261,6 +261,23 @@ def front_hits(tri, dirs, ng, tfar, out, miss):
 
 
 @kernel
+def status_counts(status, out):
+    """out[s] += the number of rays with footprint status s (``footprints``: 0..3) in status (m,)
+    int8; ``np.bincount`` on an int8 array first converts it to intp (10x slower)."""
+    c0 = c1 = c2 = c3 = 0
+    for r in range(status.shape[0]):
+        s = status[r]
+        c0 += s == 0
+        c1 += s == 1
+        c2 += s == 2
+        c3 += s == 3
+    out[0] += c0
+    out[1] += c1
+    out[2] += c2
+    out[3] += c3
+
+
+@kernel
 def emissive_hits(tri, emis, rays, L):
     """The rays whose front hit is on an emitting triangle, for ``dense_terms``: tri (m,) int64
     front hits (-1 none), emis (T + 1, 3) float32 radiance per triangle (a row is emitting
@@ -280,7 +297,7 @@ def emissive_hits(tri, emis, rays, L):
 
 
 @kernel
-def _dense_terms_one(w, rays, L, blocks, signs, out, con):
+def sky_terms_constant(w, rays, L, blocks, signs, out, con):
     """``dense_terms`` when every ray carries the same radiance L (1, 3) (an untextured sky):
     per receiver the sums ``sum_j w[i, c, j]`` and the contrasts of ``k w[i, 0, j]`` are taken
     once and then scaled by L's three channels, a third of the per-ray work of the general
@@ -327,7 +344,7 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
     w : (n, C, k) float32 per-ray operator weights (``gather_rays``); rays : (m,) int64 flat
     ray indices (receiver * k + ray) that carry radiance, ascending; L : (m, 3) float32 their
     radiance, or (1, 3): the same radiance for all of them (an untextured sky; summed by
-    ``_dense_terms_one``). blocks : (n_blocks, g) int64 and signs (g,) float64 from
+    ``sky_terms_constant``). blocks : (n_blocks, g) int64 and signs (g,) float64 from
     ``error.contrast_plan(k)``. Adds ``sum_j w[i, c, j] L_j`` to out (n, C, 3) float64 and the
     block contrasts of ``k w[i, 0, j] L_j`` (the per-ray irradiance estimates) to con
     (n, n_blocks, 3) float32 (skipped when con has no blocks).
@@ -337,7 +354,7 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
     g = blocks.shape[1] if nb else 0
     m = rays.shape[0]
     if L.shape[0] == 1 and m != 1:
-        _dense_terms_one(w, rays, L, blocks, signs, out, con)
+        sky_terms_constant(w, rays, L, blocks, signs, out, con)
         return
     x = np.zeros((k, 3), np.float64)        # the receiver's per-ray estimates (0 elsewhere)
     loc = np.zeros((C, 3), np.float64)      # its sums, added to out once
@@ -375,14 +392,19 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
 
 @kernel
 def gather_trace(scene, gid, root, first, grid_a, grid_b, u_given, nrm, gnm, org_pos, tilted, f, sh_order, w,
-                 ftab, itab, flat, radius, fill, cols, tw, status, tri_s, miss, miss_dirs, sub):
+                 ftab, itab, flat, radius, fill, cols, tw, status, tri_s, miss, miss_dirs, sub,
+                 sky_L, blocks, signs, sky_acc, sky_con):
     """``gather_rays``, the Embree trace (``embree.intersect_rays``), ``front_hits`` and
     ``footprints`` of a chunk, run sub-batch by sub-batch (about ``sub`` rays, whole receivers)
     so that the rays and hits between them stay in the caches instead of going through
     memory. Arguments as those kernels (scene, gid as ``intersect_rays``; cols, tw, status,
     tri_s (n * k,) the chunk's outputs); miss (n * k,) int64 and miss_dirs (n * k, 3) float32:
-    the escaped rays (ascending) and their directions. Returns (kept, hits, front hits,
-    n_miss); every output is what the separate kernels give (they are the ones called here).
+    the escaped rays (ascending) and their directions, or both of size 0 (not wanted).
+    A constant sky, sky_L (1, 3) float32 (else (0, 3)), is summed here, per sub-batch while its
+    weights are in cache: ``sky_terms_constant(w, escaped rays, sky_L, blocks, signs, sky_acc,
+    sky_con)`` with sky_acc (n, C, 3) float64 and sky_con (n, n_blocks, 3) float32. Returns
+    (kept, hits, front hits, n_miss); every output is what the separate kernels give (they
+    are the ones called here; the sums are per receiver, so sub-batches change no bit).
 
     (The kernels are called per sub-batch, not inlined per ray: a per-ray call of a helper
     that takes arrays pays numba's reference counting on each of them, which measured 3x
@@ -418,12 +440,15 @@ def gather_trace(scene, gid, root, first, grid_a, grid_b, u_given, nrm, gnm, org
         nh, nf, nm = front_hits(ht[:mm], dirs[:mm], hng[:mm], tfar[:mm], tri_s[a:a + mm], lmiss[:mm])
         footprints(tri_s[a:a + mm], hu[:mm], hv[:mm], ftab, itab, flat, radius, fill, cols[a:a + mm],
                    tw[a:a + mm], status[a:a + mm])
-        for x in range(nm):
-            r = lmiss[x]
-            miss[n_miss + x] = a + r
-            miss_dirs[n_miss + x, 0] = dirs[r, 0]
-            miss_dirs[n_miss + x, 1] = dirs[r, 1]
-            miss_dirs[n_miss + x, 2] = dirs[r, 2]
+        if sky_L.shape[0] == 1 and nm:
+            sky_terms_constant(w[i0:i1], lmiss[:nm], sky_L, blocks, signs, sky_acc[i0:i1], sky_con[i0:i1])
+        if miss.shape[0]:
+            for x in range(nm):
+                r = lmiss[x]
+                miss[n_miss + x] = a + r
+                miss_dirs[n_miss + x, 0] = dirs[r, 0]
+                miss_dirs[n_miss + x, 1] = dirs[r, 1]
+                miss_dirs[n_miss + x, 2] = dirs[r, 2]
         n_hit += nh
         n_front += nf
         n_miss += nm

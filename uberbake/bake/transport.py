@@ -75,13 +75,16 @@ from uberbake import buffers
 from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
 from uberbake.bake.gather_kernels import (dense_terms, emissive_hits, footprints, front_hits, gather_rays,
-                                          gather_trace)
+                                          gather_trace, sky_terms_constant, status_counts)
 from uberbake.jit import zero_non_finite
 from uberbake.threads import ordered_map, work_threads
 from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
 
 RNG_BLOCK = 256          # receivers per random stream (Latin-hypercube sample counts)
 _NO_UNIFORMS = np.zeros((0, 0, 2))
+_NO_MISS, _NO_MISS_DIRS = np.zeros(0, np.int64), np.zeros((0, 3), np.float32)   # gather_trace: no miss list
+_NO_SKY, _NO_SKY_ACC, _NO_SKY_CON = (np.zeros((0, 3), np.float32), np.zeros((0, 0, 3)),   # gather_trace:
+                                     np.zeros((0, 0, 3), np.float32))                     # no constant sky
 _SUB_RAYS = 2048         # rays per sub-batch of the fused gather kernel (its buffers: ~150 KB)
 _GATHER_RAYS = 1 << 20   # rays per block when applying the operator (bounds transient memory)
 _CHUNK_RAYS = 1 << 18     # default rays per traced batch
@@ -518,22 +521,30 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         a, b = s0 * N, s1 * N
         status = np.empty(nr * N, np.int8)
         tri_s = np.empty(nr * N, np.int64)
-        miss = np.empty(nr * N, np.int64)
         ga, gb = (grid[0], grid[1]) if grid else (0, 1)
+        sky_acc = None
         if fused:
-            # generation, trace, front test and footprint in one compiled pass per ray
-            miss_dirs = np.empty((nr * N, 3), np.float32)
+            # generation, trace, front test, footprint (and a constant sky's sums) in one
+            # compiled pass per sub-batch of rays
+            if sky_const is not None:
+                sky_acc = np.zeros((nr, C, 3))
+                miss, miss_dirs = _NO_MISS, _NO_MISS_DIRS          # summed inside: not needed
+                sky_in = (sky_const, con_blocks, con_signs, sky_acc, sky_con[s0:s1])
+            else:
+                miss, miss_dirs = np.empty(nr * N, np.int64), np.empty((nr * N, 3), np.float32)
+                sky_in = (_NO_SKY, con_blocks, con_signs, _NO_SKY_ACC, _NO_SKY_CON)
             n_traced, n_hit, n_front, n_miss = gather_trace(
                 tracer._scene.handle, tracer._gid, np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1],
                 gnm32[s0:s1], org_pos, tilted[s0:s1], f_cos, sh_order, w, lookup._rows.view(np.float32),
                 lookup._rows, lookup._flat, lookup.search_radius, n_tex, taps[a:b], tap_w[a:b], status, tri_s,
-                miss, miss_dirs, _SUB_RAYS)
+                miss, miss_dirs, _SUB_RAYS, *sky_in)
             tracer._count(nr * N)
             if record is not None:          # how to make this chunk's rays again, for a replay
                 record(partial(_chunk_rays, root, s0, ga, gb, u_given, nrm[s0:s1], gnm32[s0:s1], org_pos,
                                tilted[s0:s1], f_cos, sh_order, N))
             t1, t2 = t0, time.perf_counter()          # the fused pass is counted as trace time
         else:
+            miss = np.empty(nr * N, np.int64)
             dflat = np.empty((nr * N, 3), np.float32)
             org = np.empty((nr * N, 3), np.float32)
             tfar = np.empty(nr * N, np.float32)
@@ -552,7 +563,8 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         cst["back_face"] = n_hit - n_front
         cst["below_horizon"] = nr * N - n_traced
         if n_front:
-            cnt = np.bincount(status, minlength=4)
+            cnt = np.zeros(4, np.int64)
+            status_counts(status, cnt)
             cst["unmapped"] = int(cnt[3]) - (nr * N - n_front)     # non-front rays are status 3
             cst["rescued"] = int(cnt[1])
             cst["lost"] = int(cnt[2])
@@ -568,11 +580,15 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                 emission_E[s0:s1] = acc[:, 0]
                 emission_SH[s0:s1] = acc[:, 1:]
         if sky is not None and n_miss:
-            mi = miss[:n_miss]
-            acc = np.zeros((nr, C, 3))
-            Ls = sky_const if sky_const is not None else \
-                np.ascontiguousarray(sky(miss_dirs[:n_miss]), np.float32).reshape(-1, 3)
-            dense_terms(w, mi, Ls, con_blocks, con_signs, acc, sky_con[s0:s1])
+            acc = sky_acc
+            if acc is None:                 # not summed in the fused pass
+                acc = np.zeros((nr, C, 3))
+                mi = miss[:n_miss]
+                if sky_const is not None:
+                    sky_terms_constant(w, mi, sky_const, con_blocks, con_signs, acc, sky_con[s0:s1])
+                else:
+                    Ls = np.ascontiguousarray(sky(miss_dirs[:n_miss]), np.float32).reshape(-1, 3)
+                    dense_terms(w, mi, Ls, con_blocks, con_signs, acc, sky_con[s0:s1])
             sky_E[s0:s1] = acc[:, 0]
             sky_SH[s0:s1] = acc[:, 1:]
         t3 = time.perf_counter()
