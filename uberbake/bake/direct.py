@@ -388,6 +388,14 @@ def _shaping_params(light) -> np.ndarray:
     return out
 
 
+def _cross(a, b) -> np.ndarray:
+    """np.cross of two 3-vectors (the same products and differences, so the same bits) without
+    its ~12 us of set-up per call: the light parameters are computed per light per call."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def _light_params(light) -> np.ndarray | None:
     """(p,) float64 parameters of the light's emit kernel (None: it emits nothing)."""
     m3, o = _frame(light)
@@ -396,7 +404,7 @@ def _light_params(light) -> np.ndarray | None:
         ex = m3[0] * float(light.width)
         ey = m3[1] * float(light.height)
         s = o - 0.5 * ex - 0.5 * ey
-        nz = np.cross(ex, ey)
+        nz = _cross(ex, ey)
         area = float(np.linalg.norm(nz))
         if area <= 0:
             return None
@@ -406,11 +414,11 @@ def _light_params(light) -> np.ndarray | None:
         exl, eyl = np.linalg.norm(ex), np.linalg.norm(ey)
         rx, ry = ex / exl, ey / eyl
         ortho = abs(np.dot(ex, ey)) <= 1e-9 * exl * eyl
-        return np.concatenate([s, rx, ry, np.cross(rx, ry), [exl, eyl], ex, ey, n_emit, o,
+        return np.concatenate([s, rx, ry, _cross(rx, ry), [exl, eyl], ex, ey, n_emit, o,
                                [1.0 / area, float(ortho), _MIN_SPHERICAL_RECT]])
     if kind == "disk":
         r = float(light.radius)
-        nz = np.cross(m3[0], m3[1])
+        nz = _cross(m3[0], m3[1])
         jac = float(np.linalg.norm(nz))
         area = np.pi * r * r * jac
         if area <= 0:
@@ -432,7 +440,7 @@ def _light_params(light) -> np.ndarray | None:
         # |d/dx x d/dphi| = 2 pi r ln |cos (e0 x e2) - sin (e0 x e1)|: both quadratic forms
         a = np.linalg.inv(m3).T
         a1, a2 = a[1], a[2]
-        c02, c01 = np.cross(m3[0], m3[2]), np.cross(m3[0], m3[1])
+        c02, c01 = _cross(m3[0], m3[2]), _cross(m3[0], m3[1])
         return np.concatenate([o, m3.ravel(), a1, a2,
                                [a1 @ a1, a1 @ a2, a2 @ a2, c02 @ c02, c02 @ c01, c01 @ c01,
                                 r, ln, 2.0 * np.pi * r * ln]])
@@ -695,12 +703,19 @@ def direct_light(lights: Sequence, light_ids: Sequence[int], tracer, points: np.
             k = 1 if _is_delta(light) else k_req
             root = _light_root(rng)
             step = max(1, min(int(chunk_rays), max(_MIN_CHUNK_RAYS, -(-n * k // _MIN_CHUNKS))) // k)
-            for s in range(0, n, step):
-                e = min(n, s + step)
-                sel = np.flatnonzero(lit[s:e]) + s
-                if sel.size == 0:
+            # the lit receivers of each range [s, s + step), as views of one index array
+            lit_idx = np.flatnonzero(lit)
+            cuts = np.searchsorted(lit_idx, np.arange(0, n + step, step)).tolist()
+            grid = _grid_shape(k) if k else None
+            u_grid = np.empty((0, k, 2))
+            for c0, c1 in zip(cuts[:-1], cuts[1:]):
+                if c1 == c0:
                     continue
-                u, ga, gb = _draw_strata(sel.size, k, rng)         # drawn even if prep is None
+                sel = lit_idx[c0:c1]
+                if grid is None:          # Latin hypercube: drawn here, even if prep is None
+                    u, ga, gb = _draw_strata(c1 - c0, k, rng)
+                else:
+                    u, ga, gb = u_grid, grid[0], grid[1]
                 if prep is not None:
                     yield light, tr, sel, (u, root, ga, gb), None, prep
             yield None, None, None, None, done + 1, None   # end of this light: progress
