@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from conftest import STAGES
 from scene_builders import box, grid, make_mesh, quad, scale, scene_from_meshes, translate
 from uberbake.bake import unwrap
 from uberbake.bake.texels import footprint_candidates
@@ -237,8 +238,49 @@ def test_xatlas_worker_recovers_when_killed():
     p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
     t = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
     first = U._xatlas_unwrap(p, t, 10.0, 2)
-    for pr in list(U._WORKER._processes.values()):
-        os.kill(pr.pid, signal.SIGKILL)
-        pr.join()
+    pid = U._WORKER.proc.pid
+    os.kill(pid, signal.SIGKILL)
+    U._WORKER.proc.wait()
     again = U._xatlas_unwrap(p, t, 10.0, 2)
-    assert np.array_equal(first[0], again[0]) and first[1:] == again[1:]
+    assert np.array_equal(first[0], again[0]) and first[1:] == again[1:] and U._WORKER.proc.pid != pid
+
+
+def test_xatlas_worker_hang_and_failure_are_reported(monkeypatch):
+    """A worker that never answers is killed after the time limit and retried; one that cannot
+    start fails with its own error, not as a timeout."""
+    import uberbake.bake.unwrap as U
+
+    p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0]], np.float32)
+    t = np.array([[0, 1, 2]], np.uint32)
+    U._kill_worker()
+    monkeypatch.setattr(U, "_WORKER_CODE", "import time; time.sleep(60)")
+    monkeypatch.setattr(U, "XATLAS_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(U, "XATLAS_TRIES", 2)
+    with pytest.raises(RuntimeError, match="did not finish within 1 s, 2 tries"):
+        U._xatlas_unwrap(p, t, 10.0, 2)
+    monkeypatch.setattr(U, "_WORKER_CODE", "raise SystemExit('no xatlas here')")
+    with pytest.raises(RuntimeError, match="worker process failed 2 times: no xatlas here"):
+        U._xatlas_unwrap(p, t, 10.0, 2)
+    monkeypatch.undo()
+    U._kill_worker()
+    assert U._xatlas_unwrap(p, t, 10.0, 2)[0].shape == (1, 3, 2)
+
+
+def test_bake_from_a_script_without_main_guard(tmp_path):
+    """A pipeline script that bakes at module level (no ``if __name__ == "__main__":``) runs once:
+    the xatlas worker does not import the caller's script (a multiprocessing spawn worker did,
+    and every unwrap then failed)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "bake_it.py"
+    out = tmp_path / "out"
+    out.mkdir()
+    script.write_text("from uberbake.bake.pipeline import bake_stage\n"
+                      "print('body', flush=True)\n"
+                      f"bake_stage({str(STAGES / 'cornell_box.usda')!r}, {str(out / 'b.usda')!r}, quality='draft')\n"
+                      "print('baked', flush=True)\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["body", "baked"]
+    assert (out / "b.usda").exists()

@@ -39,7 +39,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import pickle
 import tempfile
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,42 +77,121 @@ class ChartLayout:
 # forever in a futex inside Atlas.generate, intermittently, on inputs that unwrap
 # fine on the next try). Unwraps therefore run in a separate worker process with
 # a time limit: a hung worker is killed and the unwrap retried in a fresh one.
+# The worker is a plain subprocess running ``xatlas_worker.py`` (numpy and xatlas only),
+# not a multiprocessing one: a spawn worker re-imports the caller's main script, so a
+# pipeline script without an ``if __name__ == "__main__":`` guard ran itself again there
+# and every unwrap failed as if xatlas had hung.
 XATLAS_TIMEOUT_S = 120.0
 XATLAS_TRIES = 3
 _WORKER = None
+_WORKER_LOCK = threading.Lock()
+_WORKER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "xatlas_worker.py")
+_WORKER_CODE = ("import importlib.util, sys; s = importlib.util.spec_from_file_location('uberbake_xatlas_worker', "
+                "sys.argv[1]); m = importlib.util.module_from_spec(s); s.loader.exec_module(m); m.serve()")
 
 
-def _worker():
+class _WorkerDied(Exception):
+    pass
+
+
+class _Worker:
+    """One xatlas worker process and its pipes (``xatlas_worker`` has the protocol)."""
+
+    def __init__(self):
+        import subprocess
+
+        self.err = tempfile.TemporaryFile()
+        from multiprocessing import spawn
+
+        # the interpreter multiprocessing would start (sys.executable, unless a host
+        # application that embeds Python set another with multiprocessing.set_executable)
+        exe = os.fsdecode(spawn.get_executable())
+        self.proc = subprocess.Popen([exe, "-c", _WORKER_CODE, _WORKER_FILE], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=self.err, bufsize=0)
+
+    def call(self, args, limit: float):
+        """The worker's answer to one request, waiting at most ``limit`` seconds: raises
+        TimeoutError, or _WorkerDied (with the end of its stderr) when it exits."""
+        import select
+        import struct
+
+        from uberbake.bake.xatlas_worker import write_message
+
+        try:
+            write_message(self.proc.stdin, args)
+        except (BrokenPipeError, OSError):
+            raise _WorkerDied(self._stderr_tail()) from None
+        deadline = time.monotonic() + limit
+        fd = self.proc.stdout.fileno()
+        buf = bytearray()
+        need = 8
+        while True:
+            while len(buf) < need:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError
+                ready, _, _ = select.select([fd], [], [], left)
+                if not ready:
+                    continue
+                chunk = os.read(fd, max(need - len(buf), 1 << 16))
+                if not chunk:
+                    raise _WorkerDied(self._stderr_tail())
+                buf += chunk
+            if need == 8:
+                need = 8 + struct.unpack("<Q", bytes(buf[:8]))[0]
+                continue
+            return pickle.loads(bytes(buf[8:need]))
+
+    def _stderr_tail(self) -> str:
+        try:
+            self.proc.wait(timeout=5)
+        except Exception:  # still running: its output so far
+            pass
+        self.err.seek(0)
+        text = self.err.read().decode("utf-8", "replace").strip()
+        return text.splitlines()[-1] if text else f"exit status {self.proc.returncode}"
+
+    def close(self, kill: bool = False):
+        try:
+            if kill:
+                self.proc.kill()
+            else:
+                self.proc.stdin.close()          # the worker exits at the end of its input
+            self.proc.wait(timeout=10)
+        except Exception:  # pragma: no cover - already gone, or stuck: kill it
+            self.proc.kill()
+        for f in (self.proc.stdout, self.err):
+            try:
+                f.close()
+            except OSError:  # pragma: no cover
+                pass
+
+
+def _worker() -> _Worker:
     global _WORKER
-    if _WORKER is None:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+    if _WORKER is None or _WORKER.proc.poll() is not None:
+        if _WORKER is not None:
+            _WORKER.close(kill=True)
+        else:
+            import atexit
 
-        _WORKER = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
-        import atexit
-
-        atexit.register(_shutdown_worker)
+            atexit.register(_shutdown_worker)
+        _WORKER = _Worker()
     return _WORKER
 
 
 def _shutdown_worker():
-    """At exit: stop the worker cleanly (no noise from a half-torn-down interpreter)."""
+    """At exit: let the worker finish (it exits when its input closes)."""
     global _WORKER
     if _WORKER is not None:
-        _WORKER.shutdown(wait=True, cancel_futures=True)
+        _WORKER.close()
         _WORKER = None
 
 
 def _kill_worker():
     global _WORKER
     if _WORKER is not None:
-        procs = list(getattr(_WORKER, "_processes", {}).values())
-        _WORKER.shutdown(wait=False, cancel_futures=True)
-        for pr in procs:
-            try:
-                pr.kill()
-            except Exception:  # already gone
-                pass
+        _WORKER.close(kill=True)
         _WORKER = None
 
 
@@ -119,54 +201,30 @@ def _xatlas_unwrap(points: np.ndarray, triangles: np.ndarray, texels_per_unit: f
 
     points : (v, 3) float32; triangles : (t, 3) uint32; texels_per_unit in object units.
     Returns (uv (t, 3, 2) float32 normalised xatlas UVs, x right / y down, width, height).
-    Raises RuntimeError when xatlas produces nothing usable or does not finish.
+    Raises RuntimeError when xatlas produces nothing usable, does not finish, or its worker
+    process cannot run.
     """
-    from concurrent.futures import TimeoutError as FutureTimeout
-    from concurrent.futures.process import BrokenProcessPool
-
     limit = XATLAS_TIMEOUT_S + 1e-3 * len(triangles)
-    for _ in range(XATLAS_TRIES):
-        try:
-            fut = _worker().submit(_xatlas_unwrap_impl, points, triangles, texels_per_unit, padding)
-            return fut.result(timeout=limit)
-        except (FutureTimeout, BrokenProcessPool, RuntimeError) as e:
-            _kill_worker()
-            if isinstance(e, RuntimeError) and not isinstance(e, BrokenProcessPool) and \
-                    "shutdown" not in str(e):
-                raise              # xatlas's own verdict on the mesh: no retry
+    args = (np.ascontiguousarray(points, np.float32), np.ascontiguousarray(triangles, np.uint32),
+            float(texels_per_unit), int(padding))
+    died = None
+    with _WORKER_LOCK:
+        for _ in range(XATLAS_TRIES):
+            try:
+                status, value = _worker().call(args, limit)
+            except TimeoutError:
+                _kill_worker()
+                continue
+            except _WorkerDied as e:
+                _kill_worker()
+                died = str(e)
+                continue
+            if status == "ok":
+                return value
+            raise RuntimeError(value)      # xatlas's own verdict on the mesh: no retry
+    if died is not None:
+        raise RuntimeError(f"the xatlas worker process failed {XATLAS_TRIES} times: {died}")
     raise RuntimeError(f"xatlas did not finish within {limit:.0f} s, {XATLAS_TRIES} tries")
-
-
-def _xatlas_unwrap_impl(points: np.ndarray, triangles: np.ndarray, texels_per_unit: float,
-                   padding: int) -> tuple[np.ndarray, int, int]:
-    """Run xatlas on one mesh (the only xatlas call; tests monkeypatch it to count calls).
-
-    points : (v, 3) float32; triangles : (t, 3) uint32; texels_per_unit in object units.
-    Returns (uv (t, 3, 2) float32 normalised xatlas UVs, x right / y down, width, height).
-    Raises RuntimeError when xatlas produces nothing usable.
-    """
-    import xatlas
-
-    atlas = xatlas.Atlas()
-    atlas.add_mesh(points, triangles)
-    pack = xatlas.PackOptions()
-    pack.texels_per_unit = float(texels_per_unit)
-    pack.padding = int(padding)
-    pack.bilinear = True
-    pack.resolution = 0
-    atlas.generate(xatlas.ChartOptions(), pack)
-    if atlas.atlas_count != 1 or atlas.width <= 0 or atlas.height <= 0:
-        raise RuntimeError(f"xatlas produced {atlas.atlas_count} atlases of {atlas.width}x{atlas.height}")
-    vmapping, indices, uvs = atlas[0]
-    indices = np.asarray(indices, np.int64)
-    if indices.shape != triangles.shape:
-        raise RuntimeError(f"xatlas returned {indices.shape[0]} faces for {triangles.shape[0]}")
-    if not np.array_equal(np.asarray(vmapping)[indices], triangles.astype(np.int64)):
-        raise RuntimeError("xatlas reordered the faces")
-    uv = np.asarray(uvs, np.float32)[indices]
-    if not np.isfinite(uv).all():
-        raise RuntimeError("xatlas returned non-finite UVs")
-    return uv, int(atlas.width), int(atlas.height)
 
 
 def _cache_key(points32: np.ndarray, tris32: np.ndarray, texels_per_unit: float, padding: int) -> str:
