@@ -310,7 +310,7 @@ def test_operator_on_small_pages_gives_identical_bits(monkeypatch):
     a = bake(scene, atlas, texels, 32, seed=3, chunk_receivers=256, threads=2)
     monkeypatch.setattr(buffers, "SMALL_PAGES_MIN", 0)
     b = bake(scene, atlas, texels, 32, seed=3, chunk_receivers=256, threads=2)
-    assert _on_own_mapping(b.B.data) and _on_own_mapping(b.ray_w) and not _on_own_mapping(a.B.data)
+    assert all(_on_own_mapping(x) for x in (b.B.data, b.B.indices, b.ray_w)) and not _on_own_mapping(a.B.data)
     for x, y in ((a.B.data, b.B.data), (a.B.indices, b.B.indices), (a.ray_w, b.ray_w)):
         np.testing.assert_array_equal(x, y)
     for mx, my in zip((a.E,) + a.SH, (b.E,) + b.SH):
