@@ -64,7 +64,7 @@ ROOT = os.path.dirname(HERE)
 SAMPLE_STAGES = ["stages/cornell_box.usda", "stages/two_rooms.usda", "stages/level/level.usda",
                  "stages/furnace.usda"]
 STAGE_ORDER = ["read", "unwrap", "rasterise", "transport", "direct", "bounces", "probes", "light sets",
-               "encode", "write"]
+               "doors", "encode", "write"]
 RAY_STAGES = ("transport", "direct", "light sets")
 DOC = os.path.join(ROOT, "docs", "bake-benchmark.md")
 BEGIN, END = "<!-- BENCHMARK:BEGIN -->", "<!-- BENCHMARK:END -->"
