@@ -245,6 +245,35 @@ def test_xatlas_worker_recovers_when_killed():
     assert np.array_equal(first[0], again[0]) and first[1:] == again[1:] and U._WORKER.proc.pid != pid
 
 
+def test_xatlas_worker_not_shared_with_a_forked_child():
+    """A process forked after the worker started gets a worker of its own (sharing the
+    parent's pipes would mix the two processes' messages)."""
+    import os
+    import warnings
+
+    import uberbake.bake.unwrap as U
+
+    p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0]], np.float32)
+    t = np.array([[0, 1, 2]], np.uint32)
+    first = U._xatlas_unwrap(p, t, 10.0, 2)
+    parent_worker = U._WORKER.proc.pid
+    r, w = os.pipe()
+    with warnings.catch_warnings():                   # Python 3.12+ warns about fork with threads
+        warnings.simplefilter("ignore", DeprecationWarning)
+        pid = os.fork()
+    if pid == 0:                                      # the child: unwrap, report, leave at once
+        try:
+            ok = U._xatlas_unwrap(p, t, 10.0, 2)[1:] == first[1:] and U._WORKER.proc.pid != parent_worker
+            os.write(w, b"1" if ok else b"0")
+        finally:
+            os._exit(0)
+    os.close(w)
+    assert os.read(r, 1) == b"1"
+    os.waitpid(pid, 0)
+    os.close(r)
+    assert U._WORKER.proc.pid == parent_worker and U._xatlas_unwrap(p, t, 10.0, 2)[1:] == first[1:]
+
+
 def test_xatlas_worker_hang_and_failure_are_reported(monkeypatch):
     """A worker that never answers is killed after the time limit and retried; one that cannot
     start fails with its own error, not as a timeout."""

@@ -100,6 +100,7 @@ class _Worker:
     def __init__(self):
         import subprocess
 
+        self.owner = os.getpid()             # a forked child must not share these pipes
         self.err = tempfile.TemporaryFile()
         from multiprocessing import spawn
 
@@ -169,6 +170,8 @@ class _Worker:
 
 def _worker() -> _Worker:
     global _WORKER
+    if _WORKER is not None and _WORKER.owner != os.getpid():
+        _WORKER = None                       # inherited through fork: the parent's, left alone
     if _WORKER is None or _WORKER.proc.poll() is not None:
         if _WORKER is not None:
             _WORKER.close(kill=True)
@@ -183,7 +186,7 @@ def _worker() -> _Worker:
 def _shutdown_worker():
     """At exit: let the worker finish (it exits when its input closes)."""
     global _WORKER
-    if _WORKER is not None:
+    if _WORKER is not None and _WORKER.owner == os.getpid():
         _WORKER.close()
         _WORKER = None
 
