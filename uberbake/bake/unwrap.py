@@ -84,6 +84,7 @@ class ChartLayout:
 XATLAS_TIMEOUT_S = 120.0
 XATLAS_TRIES = 3
 _WORKER = None
+_AT_EXIT = False
 _WORKER_LOCK = threading.Lock()
 _WORKER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "xatlas_worker.py")
 _WORKER_CODE = ("import importlib.util, sys; s = importlib.util.spec_from_file_location('uberbake_xatlas_worker', "
@@ -169,16 +170,17 @@ class _Worker:
 
 
 def _worker() -> _Worker:
-    global _WORKER
+    global _WORKER, _AT_EXIT
     if _WORKER is not None and _WORKER.owner != os.getpid():
         _WORKER = None                       # inherited through fork: the parent's, left alone
     if _WORKER is None or _WORKER.proc.poll() is not None:
         if _WORKER is not None:
             _WORKER.close(kill=True)
-        else:
+        if not _AT_EXIT:                     # once per process, however often workers restart
             import atexit
 
             atexit.register(_shutdown_worker)
+            _AT_EXIT = True
         _WORKER = _Worker()
     return _WORKER
 
