@@ -304,3 +304,24 @@ def test_door_bakes_only_the_lights_that_reach_its_opening():
     # the far light's box holds its own room only
     lo, hi = base.reach[1][:2]
     assert lo[0] > 9.0 and hi[0] < 13.0
+
+
+def test_a_door_with_no_base_light_traces_nothing_and_is_exactly_empty(monkeypatch):
+    """No emission, no sky and no base light (a level whose every light is in a dynamic set):
+    nothing can flow through the opening, so the door is skipped without a ray. Forcing the
+    full bake on the same stage traces rays and finds exactly zero everywhere."""
+    st = dataclasses.replace(SETTINGS, max_bounces=2)
+    scene = two_rooms(emission=0.0)
+    base = prepare_base(scene, st, rng=np.random.default_rng(7))
+    assert not base.has_surface_light(scene) and base.passes_no_light(scene, DOOR_LO, DOOR_HI)
+    c = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(8), n_direct=32, n_gather=32)
+    assert c.stats["no_base_light"] and c.stats["rays"] == 0 and c.receivers.size == 0
+    assert c.E.shape == (0, 3) and c.sh.shape == (0, 4, 3)
+    monkeypatch.setattr(DoorBase, "passes_no_light", lambda self, *a: False)
+    full = bake_door(scene, 0, base=base, settings=st, rng=np.random.default_rng(8), n_direct=32, n_gather=32)
+    assert full.stats["rays"] > 10_000 and full.stats["n_direct_receivers"] > 100
+    assert full.receivers.size == 0 and full.stats["energy_direct"] == 0.0
+    # any source of the base keeps the door: a light in room A, or emission in room B
+    for s2 in (two_rooms(emission=0.0, light_in_a=True), two_rooms(emission=1e-3)):
+        b2 = prepare_base(s2, st, rng=np.random.default_rng(7))
+        assert not b2.passes_no_light(s2, DOOR_LO, DOOR_HI)

@@ -194,3 +194,23 @@ def test_sample_rejects_negative_weights_and_missing_pages(dyn, tmp_path, capsys
     assert main(["sample", str(copy / "bake.usda"), "--points", str(pts)]) == 1
     err = capsys.readouterr().err
     assert "lightmap page" in err and "Traceback" not in err
+
+
+def test_door_of_a_level_whose_every_light_is_in_a_set_is_empty_and_traces_nothing(tmp_path):
+    """A door carries the base's light only (docs/doors.md). With every light in a dynamic set
+    the base is dark, so the door is stored empty, with a warning naming it, and costs no ray;
+    the same level with its lights static gives the door light."""
+    from uberbake import levelgen
+
+    reps = {}
+    for sets in (None, 0):
+        path = tmp_path / f"l{sets}.usda"
+        levelgen.generate_level(path, rooms=(2, 1), props_per_room=1, lights_per_room=1, light_sets=sets)
+        reps[sets] = bake_stage(str(path), str(tmp_path / f"b{sets}.usda"), quality="draft", samples=16)
+    dark = [c for c in reps[None].contributions if c.kind == "door"]
+    lit = [c for c in reps[0].contributions if c.kind == "door"]
+    assert len(dark) == len(lit) == 1
+    assert dark[0].n_receivers == 0 and dark[0].rays == 0 and dark[0].stats["no_base_light"]
+    assert any(d.prim == dark[0].path and "carries none" in d.message for d in reps[None].diagnostics)
+    assert lit[0].n_receivers > 100 and lit[0].rays > 0 and not lit[0].stats["no_base_light"]
+    assert not any("carries none" in d.message for d in reps[0].diagnostics)

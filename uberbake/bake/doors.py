@@ -110,6 +110,29 @@ class DoorBase:
     sky_stored: bool = True
     shadow_tracers: dict = field(default_factory=dict)
     reach: dict = field(default_factory=dict, repr=False)   # light id -> culling.light_reach box
+    _lit: list = field(default_factory=list, repr=False)     # memo of has_surface_light
+
+    def has_surface_light(self, scene) -> bool:
+        """Whether a ray through an opening can bring back any base light of its own: some
+        texel's ``base_L_out``, a triangle's emission or a sky is non-zero. Exact (no
+        sampling), computed once."""
+        if not self._lit:
+            sky = self.sky
+            dark_sky = sky is None or (hasattr(sky, "radiance") and not np.any(np.asarray(sky.radiance)))
+            self._lit.append(bool(np.any(self.base_L_out)) or bool(np.any(_tri_emission(scene)))
+                             or not dark_sky)
+        return self._lit[0]
+
+    def passes_no_light(self, scene, lo, hi) -> bool:
+        """True when the base has nothing that could flow through the box (lo, hi): no
+        surface light (`has_surface_light`) and no base light, baked or run time, whose
+        reach box meets it. S_door is then exactly zero, and its bake traces nothing.
+        This is the usual case of a level whose every light is in a dynamic set: a door
+        carries the base's light only (docs/doors.md)."""
+        if self.has_surface_light(scene):
+            return False
+        ids = tuple(self.light_ids) + tuple(self.runtime_light_ids)
+        return not self.lights_reaching(scene, ids, lo, hi)
 
     def lights_reaching(self, scene, ids, lo, hi) -> list:
         """The lights of ``ids`` whose direct light can reach the box (lo, hi): those whose
@@ -1045,8 +1068,21 @@ def bake_door(scene, door_index: int, *, base: DoorBase, settings, rng: np.rando
     st = dict(rays=0)
 
     t0 = time.perf_counter()
-    ds = _Scene(scene, door, base, extra_blockers)
     lo, hi = door_sampling_box(scene, door)
+    if base.passes_no_light(scene, lo, hi):
+        # nothing of the base can flow through: S_door is exactly zero (no rays)
+        st.update({k: 0 for k in ("rays_direct", "rays_lights", "rays_photons", "rays_gather",
+                                  "n_direct_receivers", "n_direct_gathered", "n_bounce_receivers",
+                                  "n_photons_landed", "n_clusters", "receivers_considered")})
+        st.update({k: 0.0 for k in ("energy_direct", "energy_bounce", "energy_further",
+                                    "energy_dropped_further", "t_setup", "t_direct", "t_lights",
+                                    "t_photons", "t_bounce", "t_further")})
+        st["no_base_light"] = True
+        st["t_total"] = time.perf_counter() - t_all
+        return DoorContribution(receivers=np.zeros(0, np.int64), E=np.zeros((0, 3)), sh=np.zeros((0, nc, 3)),
+                                stats=st)
+    st["no_base_light"] = False
+    ds = _Scene(scene, door, base, extra_blockers)
     faces = _box_faces(lo, hi)
     st["t_setup"] = time.perf_counter() - t0
 

@@ -329,6 +329,11 @@ def bake_scene(scene, settings: BakeSettings, *, progress=None) -> dict:
                                                                                         spawn_key=(17, k))))
                 _probe_stats(c)
             c.texel_L_out = None
+            if c.stats.get("no_base_light"):
+                warnings.append(Diagnostic(
+                    "warning", c.path, "no light of the base (dynamic light sets off, doors closed) reaches "
+                    "the door's opening, so it carries none; stored empty (a door carries the base's light "
+                    "only: docs/doors.md)"))
             contributions.append(c)
             rays += c.rays
         progress("doors", len(scene.doors), len(scene.doors))

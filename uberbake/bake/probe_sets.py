@@ -430,9 +430,9 @@ def door_probes(scene, ctx: ProbeSetContext, door_index: int, door_base, *, texe
     P = ctx.n_probes
     sh = np.zeros((P, 4, 3))
     rays = 0
-    if P:
+    lo, hi = door_sampling_box(scene, door)
+    if P and not door_base.passes_no_light(scene, lo, hi):
         pos = np.asarray(pb.positions, np.float64)
-        lo, hi = door_sampling_box(scene, door)
         faces = _box_faces(lo, hi)
         # a probe can only receive light through the opening if it sees the opening: only the
         # probes inside the opening's reach box (rays from the doorway, leaf open) are tested
