@@ -766,3 +766,53 @@ def test_regional_solve_matches_dense_series(furnace, probe_bounces):
         got_sh[sh_rows] = sh
         np.testing.assert_allclose(got_sh, want_sh, rtol=1e-10, atol=1e-12)
     assert (reg._acc == 0).all() and (reg._scratch() == 0).all()      # scratch left clean
+
+
+def test_compiled_apply_matches_scipy_and_ignores_rows_and_threads(furnace, monkeypatch):
+    """operator_kernels.apply_taps against scipy's B @ L and the batched matmul it replaced
+    (float32 rounding apart), and the same bits whatever rows are asked and on any thread count."""
+    scene, atlas, texels, tr = furnace
+    assert tr._taps4 is not None
+    L = np.zeros((texels.n + 1, 3), np.float32)
+    L[:-1] = np.random.default_rng(2).random((texels.n, 3))
+    L[:-1][::3] = 0.0                                    # rays whose taps are all dark are skipped
+    got = tr.apply_padded(L)
+    ref = dataclasses.replace(tr)                        # no cached _taps4: scipy's path
+    ref.__dict__["_taps4"] = None
+    want = ref.apply_padded(L)
+    scale = np.abs(want).max(axis=0, keepdims=True)
+    np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=2e-6)
+    rows = np.array([5, 0, 17, texels.n - 1, 17])
+    np.testing.assert_array_equal(tr.apply_rows(L, rows, slice(1, None)), got[rows, 1:])
+    monkeypatch.setenv("UBERBAKE_THREADS", "3")
+    np.testing.assert_array_equal(tr.apply_padded(L, 0), got[:, :1])
+
+
+def test_rows_seeing_marks_every_receiver_with_a_ray_on_the_texels(furnace):
+    from uberbake.bake.lightsets import RegionalTransport
+
+    scene, atlas, texels, tr = furnace
+    reg = RegionalTransport(tr)
+    rng = np.random.default_rng(6)
+    for m in (1, 40, texels.n // 2):
+        tx = np.sort(rng.choice(texels.n, m, replace=False))
+        rays = np.flatnonzero(np.isin(tr.B.indices.reshape(-1, 4), tx).any(axis=1))
+        np.testing.assert_array_equal(reg.rows_seeing(tx), np.unique(rays // tr.n_rays))
+    assert not reg._mark.any()
+
+
+@pytest.mark.parametrize("n_rays", [1, 3, 64, 100, 255, 4096, 65537])
+def test_rows_seeing_quotient_is_exact_at_every_multiple(n_rays):
+    # the kernel divides by a multiplication and a correction: rays on and next to each
+    # multiple of n_rays, up to int32's top (or 2^26 receivers, the mark's size), land in the
+    # right receiver
+    from uberbake.bake.operator_kernels import mark_rows_seeing
+
+    top = min(np.iinfo(np.int32).max, (1 << 26) * n_rays - 1)
+    k = np.unique(np.r_[np.arange(0, 300), np.linspace(0, top // n_rays, 3000).astype(np.int64)])
+    rays = np.unique((k[:, None] * n_rays + np.array([-1, 0, 1])[None, :]).ravel())
+    rays = rays[(rays >= 0) & (rays <= top)].astype(np.int32)
+    mark = np.zeros(top // n_rays + 1, bool)
+    for i in range(0, rays.size, 7):            # a few rays per transposed-operator row
+        mark_rows_seeing(np.array([i, min(i + 7, rays.size)], np.int64), rays, np.zeros(1, np.int64), n_rays, mark)
+    np.testing.assert_array_equal(np.flatnonzero(mark), np.unique(rays.astype(np.int64) // n_rays))

@@ -231,13 +231,14 @@ class RegionalTransport:
         starts, ends = BT.indptr[texels], BT.indptr[texels + 1]
         if int((ends - starts).sum()) == 0:
             return np.zeros(0, np.int64)
-        idx = np.concatenate([BT.indices[a:b] for a, b in zip(starts, ends)]) if texels.size < 64 else \
-            BT[texels].indices
-        # a mark per receiver instead of np.unique: no sort of every touching ray
+        from uberbake.bake.operator_kernels import mark_rows_seeing     # (numba: not on import)
+
+        # a mark per receiver instead of np.unique: no sort of every touching ray, and the
+        # index arrays read in place (operator_kernels.py)
         if self._mark is None:
             self._mark = np.zeros(self.t.n_receivers, bool)
         mark = self._mark
-        mark[idx // self.N] = True
+        mark_rows_seeing(BT.indptr, BT.indices, np.ascontiguousarray(texels, np.int64), self.N, mark)
         rows = np.flatnonzero(mark)
         mark[rows] = False
         return rows.astype(np.int64)
@@ -258,6 +259,8 @@ class RegionalTransport:
         L = self._scratch()
         L[texels] = L_vals
         try:
+            if t._taps4 is not None:
+                return t.apply_rows(L, rows, channels)
             if rows.size > self.FULL_FRACTION * t.n_receivers:
                 return t.apply_padded(L, channels)[rows]
             w = t.ray_w[:, channels, :] if not isinstance(channels, int) else t.ray_w[:, channels:channels + 1, :]

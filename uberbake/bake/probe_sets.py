@@ -108,10 +108,13 @@ class ProbeOperator:
         texels = np.asarray(texels, np.int64)
         if texels.size == 0 or self.B.nnz == 0:
             return np.zeros(0, np.int64)
+        from uberbake.bake.operator_kernels import mark_rows_seeing     # (numba: not on import)
+
         if self._BT is None:
             self._BT = self.B.T.tocsr()
-        idx = self._BT[texels].indices
-        return np.unique(idx.astype(np.int64) // self.n_rays)
+        mark = np.zeros(self.n_probes, bool)
+        mark_rows_seeing(self._BT.indptr, self._BT.indices, np.ascontiguousarray(texels), self.n_rays, mark)
+        return np.flatnonzero(mark).astype(np.int64)
 
     def apply(self, probes: np.ndarray, L_out: np.ndarray) -> np.ndarray:
         """(k, 4, 3) float64 SH the probes ``probes`` (k,) receive from texel radiance L_out (n_texels, 3)."""

@@ -76,6 +76,7 @@ from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
 from uberbake.bake.gather_kernels import (dense_terms, emissive_hits, footprints, front_hits, gather_rays,
                                           gather_trace, sky_terms_constant, status_counts)
+from uberbake.bake.operator_kernels import apply_taps
 from uberbake.jit import zero_non_finite
 from uberbake.threads import ordered_map, work_threads
 from uberbake.sampling import _grid_shape, frame_from_normal, stratified_2d
@@ -175,12 +176,48 @@ class Transport:
         w = self.ray_w[:, sel, :]
         out = np.empty((self.n_receivers, w.shape[1], 3))
         N = self.n_rays
+        if self._taps4 is not None and w.dtype == np.float32:
+            return self.apply_rows(L, np.arange(self.n_receivers), channels)
         step = max(1, _GATHER_RAYS // N)
         for r0 in range(0, self.n_receivers, step):
             r1 = min(self.n_receivers, r0 + step)
             Lr = self._rows(r0 * N, r1 * N) @ L                       # (rays, 3) float32
             out[r0:r1] = np.matmul(w[r0:r1], Lr.reshape(r1 - r0, N, 3))
         return out
+
+    def apply_rows(self, L: np.ndarray, rows: np.ndarray, channels=None) -> np.ndarray:
+        """`apply_padded` for receivers ``rows`` (m,) only: (m, n_sel, 3) float64. One
+        compiled pass over their rays (operator_kernels.apply_taps) on the work threads;
+        a receiver's value is the same whichever rows are asked for."""
+        sel = slice(None) if channels is None else (slice(channels, channels + 1)
+                                                    if isinstance(channels, (int, np.integer)) else channels)
+        w = self.ray_w[:, sel, :]
+        rows = np.ascontiguousarray(rows, np.int64)
+        out = np.empty((rows.size, w.shape[1], 3))
+        taps = self._taps4
+        if taps is None or w.dtype != np.float32:
+            return self.apply_padded(L, channels)[rows]
+        L = np.ascontiguousarray(L, np.float32)
+        step = max(256, -(-rows.size // (4 * work_threads())))
+
+        def run(a):
+            apply_taps(taps[0], taps[1], L, w, rows[a:a + step], out[a:a + step])
+
+        for _ in ordered_map(run, range(0, rows.size, step)):
+            pass
+        return out
+
+    @cached_property
+    def _taps4(self):
+        """(taps (n_rays_total, 4), tap weights (n_rays_total, 4) float32) views of ``B``'s
+        arrays when every row has exactly four entries (as ``build_transport`` makes it),
+        else None (then ``apply_padded`` uses scipy)."""
+        B = self.B
+        n = B.shape[0]
+        if B.data.dtype != np.float32 or B.indptr.shape[0] != n + 1 or int(B.indptr[-1]) != 4 * n or \
+                not np.array_equal(B.indptr, np.arange(0, 4 * n + 1, 4)):
+            return None
+        return B.indices.reshape(n, 4), B.data.reshape(n, 4)
 
     def _rows(self, a: int, b: int) -> sp.csr_matrix:
         """Rows a..b of B as a csr view (no copy of its arrays)."""

@@ -1,0 +1,84 @@
+"""Compiled kernels that apply the transport operator (``transport.Transport``) after the trace.
+
+The operator is ``B`` (one row per gather ray: four bilinear texel taps, padded with
+the zero column ``n_texels``) followed by the per-receiver ray weights ``ray_w``
+(n_receivers, C, N). Every bounce of the base, of each light set and of each door
+applies it, so on a level with many sets these products are most of the bake after
+the trace (docs/transport.md "Applying the operator").
+
+* :func:`apply_taps` computes ``out[r, c] = sum_j w[r, c, j] * sum_t tw[ray, t] * L[taps[ray, t]]``
+  for any receivers in one pass, where scipy's ``B @ L`` followed by a batched
+  ``np.matmul`` made two (and a (rays, 3) temporary). The tap sum is float32 in tap
+  order, as scipy's ``csr_matvecs`` does it; the ray sum is float64.
+* :func:`mark_rows_seeing` marks the receivers with a ray tapping any of some texels,
+  reading the transposed operator's index arrays in place (scipy's ``BT[texels]``
+  copied the selected rows, values included, before the marks were set).
+
+Plain loops compiled by numba (``uberbake.jit``); a receiver's result depends on its
+own rows only, so the chunking and the thread count never change it.
+"""
+from __future__ import annotations
+
+from uberbake.jit import kernel
+
+__all__ = ["apply_taps", "mark_rows_seeing"]
+
+
+@kernel
+def apply_taps(taps, tap_w, L, w, rows, out):
+    """Receivers ``rows`` of the operator applied to texel radiance ``L``.
+
+    taps, tap_w : (n_rays_total, 4) int32/int64, float32: ``B``'s columns and values
+        (receiver r's rays are rows r*N .. r*N + N - 1).
+    L : (n_texels + 1, 3) float32 radiance (last row zero).
+    w : (n_receivers, C', N) float32 ray weights of the selected channels.
+    rows : (m,) int64 receivers; out : (m, C', 3) float64, written.
+    """
+    C = w.shape[1]
+    N = w.shape[2]
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        for c in range(C):
+            for k in range(3):
+                out[i, c, k] = 0.0
+        base = r * N
+        for j in range(N):
+            ray = base + j
+            a0 = tap_w[ray, 0] * L[taps[ray, 0], 0]
+            a1 = tap_w[ray, 0] * L[taps[ray, 0], 1]
+            a2 = tap_w[ray, 0] * L[taps[ray, 0], 2]
+            for t in range(1, 4):
+                col = taps[ray, t]
+                tw = tap_w[ray, t]
+                a0 += tw * L[col, 0]
+                a1 += tw * L[col, 1]
+                a2 += tw * L[col, 2]
+            if a0 == 0.0 and a1 == 0.0 and a2 == 0.0:
+                continue
+            for c in range(C):
+                wc = float(w[r, c, j])
+                out[i, c, 0] += wc * a0
+                out[i, c, 1] += wc * a1
+                out[i, c, 2] += wc * a2
+
+
+@kernel
+def mark_rows_seeing(indptr, indices, texels, n_rays, mark):
+    """``mark[ray // n_rays] = True`` for every ray of the transposed operator's rows ``texels``.
+
+    indptr, indices : the (n_texels + 1, n_rays_total) CSR matrix ``B.T``'s arrays.
+    texels : (m,) int64 rows; n_rays : gather rays per receiver; mark : (n_receivers,) bool.
+    """
+    # the quotient by a multiplication and one correction: an integer division per entry
+    # (tens of cycles) was most of the time when a set's region is the whole level
+    inv = 1.0 / n_rays
+    for i in range(texels.shape[0]):
+        t = texels[i]
+        for p in range(indptr[t], indptr[t + 1]):
+            ray = indices[p]
+            q = int(ray * inv)
+            if q * n_rays > ray:
+                q -= 1
+            elif (q + 1) * n_rays <= ray:
+                q += 1
+            mark[q] = True
