@@ -29,6 +29,10 @@ a fresh subprocess runs ``bake_stage`` and reports:
                     on the same ``ray_threads()`` threads;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
   ``UBERBAKE_THREADS=1`` gives the single-thread ratio.
+  A stage whose first bake takes under 1 s is baked 5 times in its subprocess, under 10 s
+  3 times (``--runs N`` sets it): each kernel's bake time and its replay time are the least
+  over the runs, each side on its own, and the stage times those of the fastest run. (One
+  run of a kernel of a few ms swung 0.7-1.3 against its replay from run to run.)
 
   Bounces, encode, write, rasterise are not ray stages. Embree builds a BVH on its
   first query; the benchmark's tracer warms it in its constructor (counted under
@@ -43,7 +47,7 @@ a fresh subprocess runs ``bake_stage`` and reports:
 
 Usage:
   python benchmarks/bake.py [--quick] [--quality draft] [--level-rooms 6x6] [--write-docs]
-                            [--tracemalloc] [--stages a.usda b.usda ...]
+                            [--tracemalloc] [--runs N] [--stages a.usda b.usda ...]
 ``--quick``: the four sample stages only (a few seconds). ``--write-docs`` writes the
 table into docs/bake-benchmark.md between the BENCHMARK markers.
 """
@@ -110,7 +114,16 @@ class _PeakRSS:
 
 
 # -- child: one bake ------------------------------------------------------------------------
-def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
+def runs_for(first_s: float, runs: int | None) -> int:
+    """How many times a stage is baked: ``runs`` if given, else 5 for a bake under 1 s after
+    the first, 3 under 10 s, 1 above (a kernel of a few ms swung 0.7-1.3 against its replay
+    from one run to the next)."""
+    if runs is not None:
+        return max(1, runs)
+    return 5 if first_s < 1.0 else 3 if first_s < 10.0 else 1
+
+
+def run_one(stage_path: str, quality: str, use_tracemalloc: bool, runs: int | None = None) -> dict:
     import numpy as np  # noqa: F401  (imports before the memory baseline)
 
     import uberbake.raytrace as rt
@@ -318,6 +331,35 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     charge("other", time.perf_counter())
     total = time.perf_counter() - t0
     peak_rss = rss.peak
+    # Short bakes are measured again (see runs_for): each kernel's bake time and raw replay
+    # time are the least over the runs, each on its own (the rays are the same every run: the
+    # bake is deterministic), and the stage times are those of the fastest run. Memory is the
+    # first run's: later runs reuse heap pages the first one touched.
+    n_runs = 1 if use_tracemalloc else runs_for(total, runs)
+    first = dict(rays=dict(rays), raw=dict(raw), wall=dict(wall), kern_wall=dict(kern["wall"]),
+                 kern_raw=dict(kern["raw"]), kern_raw_direct=dict(kern["raw_direct"]))
+    first_rays, first_spilled = dict(kern["rays"]), dict(kern["spilled"])
+    best_k = {k: first[k] for k in ("kern_wall", "kern_raw", "kern_raw_direct")}
+    best_run = (total, first["rays"], first["raw"], first["wall"])
+    for _ in range(n_runs - 1):
+        for d_ in (rays, raw, wall, kern["wall"], kern["raw"], kern["raw_direct"], kern["rays"], kern["spilled"]):
+            d_.clear()
+        state.update(prev=None, rays=0, raw=0.0)
+        gc.collect()
+        t1 = state["t"] = time.perf_counter()
+        pipeline.bake_stage(stage_path, out, quality=quality, progress=progress)
+        charge("other", time.perf_counter())
+        t_run = time.perf_counter() - t1
+        for key, cur in (("kern_wall", kern["wall"]), ("kern_raw", kern["raw"]),
+                         ("kern_raw_direct", kern["raw_direct"])):
+            best_k[key] = {k: min(v, cur.get(k, v)) for k, v in best_k[key].items()}
+        if t_run < best_run[0]:
+            best_run = (t_run, dict(rays), dict(raw), dict(wall))
+    total = best_run[0]
+    rays.clear(), rays.update(best_run[1]), raw.clear(), raw.update(best_run[2])
+    wall.clear(), wall.update(best_run[3])
+    kern["wall"], kern["raw"], kern["raw_direct"] = best_k["kern_wall"], best_k["kern_raw"], best_k["kern_raw_direct"]
+    kern["rays"], kern["spilled"] = first_rays, first_spilled
     res = dict(stage=stage_path, texels=int(rep.n_texels), report_rays=int(rep.rays_traced), total_s=total,
                rays=rays, raw_s=raw, transport_bytes=int(rep.stats.get("transport_bytes", 0)),
                base_rss=base_rss, peak_rss=peak_rss,
@@ -334,13 +376,16 @@ def run_one(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
     res["twin_rss"] = twin_rss[0]
     res["threads"] = rt.ray_threads()
     res["warmup_s"] = warmup_s
+    res["runs"] = n_runs
     res["stage_s"] = {k: v - raw.get(k, 0.0) for k, v in wall.items() if k != "other"}
     res["other_s"] = wall.get("other", 0.0) - raw.get("other", 0.0)
     return res
 
 
-def _child(stage_path: str, quality: str, use_tracemalloc: bool) -> dict:
+def _child(stage_path: str, quality: str, use_tracemalloc: bool, runs: int | None = None) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--child", stage_path, "--quality", quality]
+    if runs is not None:
+        cmd += ["--runs", str(runs)]
     if use_tracemalloc:
         cmd.append("--tracemalloc")
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
@@ -384,6 +429,8 @@ def table(results: list) -> str:
         if "tracemalloc_peak" in r:
             mem += f"; tracemalloc {r['tracemalloc_peak'] / max(r['texels'], 1):,.0f}"
         name = r.get("label") or os.path.basename(r["stage"])
+        if r.get("runs", 1) > 1:
+            name += f" (best of {r['runs']})"
         probe = f" (+{s['other_rays'] / 1e6:.2f}M)" if s["other_rays"] else ""
         lines.append(f"| {name} | {r['texels']:,} | {s['gather'] / 1e6:.2f}M + {s['shadow'] / 1e6:.2f}M"
                      f"{probe} "
@@ -412,10 +459,12 @@ def main(argv=None) -> int:
     ap.add_argument("--tracemalloc", action="store_true", help="also report tracemalloc's peak per texel")
     ap.add_argument("--write-docs", action="store_true", help="write the table into docs/bake-benchmark.md")
     ap.add_argument("--json", default=None, help="also dump the raw per-stage results to this file")
+    ap.add_argument("--runs", type=int, default=None,
+                    help="bakes per stage, best kept (default: 5 under 1 s, 3 under 10 s, else 1)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
-        print(json.dumps(run_one(a.child, a.quality, a.tracemalloc)))
+        print(json.dumps(run_one(a.child, a.quality, a.tracemalloc, a.runs)))
         return 0
 
     stages = [(os.path.join(ROOT, s), None) for s in (a.stages or SAMPLE_STAGES)]
@@ -429,7 +478,7 @@ def main(argv=None) -> int:
         stages.append((path, f"levelgen -r {nx}x{nz}"))
     results = []
     for path, label in stages:
-        r = _child(path, a.quality, False)
+        r = _child(path, a.quality, False, a.runs)
         if a.tracemalloc:
             r["tracemalloc_peak"] = _child(path, a.quality, True)["tracemalloc_peak"]
         r["label"] = label
