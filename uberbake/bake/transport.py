@@ -124,6 +124,8 @@ class Transport:
     stats : dict of counts (traced, hits, escaped, back_face, unmapped, rescued,
         lost, below_horizon) and timings in seconds (t_sample, t_trace, t_map,
         t_assemble, t_total).
+    four_taps : True when ``B`` has exactly four entries per row (``build_transport`` makes
+        it so and says so: checking its indptr cost 116 ms on a 8.8M-ray operator).
 
     Derived: ``E`` (n_recv, n_texels) csr float32 with ``(E @ L_out)[i]`` the
     irradiance along receiver i's normal; ``SH`` tuple of n_coeffs such csr with
@@ -144,6 +146,7 @@ class Transport:
     stats: dict = field(default_factory=dict)
     emission_contrast: np.ndarray | None = None
     sky_contrast: np.ndarray | None = None
+    four_taps: bool = False
 
     @property
     def n_receivers(self) -> int:
@@ -214,8 +217,9 @@ class Transport:
         else None (then ``apply_padded`` uses scipy)."""
         B = self.B
         n = B.shape[0]
-        if B.data.dtype != np.float32 or B.indptr.shape[0] != n + 1 or int(B.indptr[-1]) != 4 * n or \
-                not np.array_equal(B.indptr, np.arange(0, 4 * n + 1, 4)):
+        if B.data.dtype != np.float32 or B.indptr.shape[0] != n + 1 or int(B.indptr[-1]) != 4 * n:
+            return None
+        if not self.four_taps and not np.array_equal(B.indptr, np.arange(0, 4 * n + 1, 4)):
             return None
         return B.indices.reshape(n, 4), B.data.reshape(n, 4)
 
@@ -653,7 +657,8 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     hit_fraction = st["hits"] / max(st["traced"], 1)
     return Transport(B=B, ray_w=ray_w, emission_E=emission_E, emission_SH=emission_SH, sky_E=sky_E,
                      sky_SH=sky_SH, n_rays=N, rays_traced=int(st["traced"]), hit_fraction=float(hit_fraction),
-                     sh_order=sh_order, stats=st, emission_contrast=emission_con, sky_contrast=sky_con)
+                     sh_order=sh_order, stats=st, emission_contrast=emission_con, sky_contrast=sky_con,
+                     four_taps=True)
 
 
 # -- bounces and SH --------------------------------------------------------------------------
