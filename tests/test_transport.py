@@ -801,6 +801,27 @@ def test_rows_seeing_marks_every_receiver_with_a_ray_on_the_texels(furnace):
     assert not reg._mark.any()
 
 
+@pytest.mark.parametrize("forward", [1e-9, 1e9])
+def test_rows_seeing_walks_forward_or_transposed_to_the_same_receivers(furnace, forward):
+    # FORWARD_FRACTION 1e9: always the receivers' own taps (mark_rows_tapping); 1e-9: always
+    # the transposed operator (mark_rows_seeing); both must give the exact receivers
+    from uberbake.bake.lightsets import RegionalTransport
+
+    scene, atlas, texels, tr = furnace
+    reg = RegionalTransport(tr)
+    reg.FORWARD_FRACTION = forward
+    rng = np.random.default_rng(11)
+    for m in (1, 7, texels.n // 3, texels.n - 1, texels.n):
+        tx = np.sort(rng.choice(texels.n, m, replace=False))
+        rays = np.flatnonzero(np.isin(tr.B.indices.reshape(-1, 4), tx).any(axis=1))
+        np.testing.assert_array_equal(reg.rows_seeing(tx), np.unique(rays // tr.n_rays))
+    assert not reg._mark.any() and (reg._in_texels is None or not reg._in_texels.any())
+    parts = [np.sort(rng.choice(tr.n_receivers, k, replace=False)) for k in (0, 3, 50, tr.n_receivers)]
+    np.testing.assert_array_equal(reg.union(parts[:3]), np.unique(np.concatenate(parts[:3])))
+    np.testing.assert_array_equal(reg.union(parts), np.arange(tr.n_receivers))
+    assert not reg._mark.any()
+
+
 @pytest.mark.parametrize("n_rays", [1, 3, 64, 100, 255, 4096, 65537])
 def test_rows_seeing_quotient_is_exact_at_every_multiple(n_rays):
     # the kernel divides by a multiplication and a correction: rays on and next to each

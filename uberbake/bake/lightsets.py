@@ -221,6 +221,7 @@ class RegionalTransport:
         self.N = int(transport.n_rays)
         self.BT = transport.B.T.tocsr()          # (n_texels + 1, n_rays_total)
         self._mark = None
+        self._in_texels = None
         self.nbytes = int(self.BT.data.nbytes + self.BT.indices.nbytes + self.BT.indptr.nbytes)
 
     def rows_seeing(self, texels: np.ndarray) -> np.ndarray:
@@ -231,14 +232,44 @@ class RegionalTransport:
         starts, ends = BT.indptr[texels], BT.indptr[texels + 1]
         if int((ends - starts).sum()) == 0:
             return np.zeros(0, np.int64)
-        from uberbake.bake.operator_kernels import mark_rows_seeing     # (numba: not on import)
+        from uberbake.bake.operator_kernels import mark_rows_seeing, mark_rows_tapping  # (numba: not on import)
 
         # a mark per receiver instead of np.unique: no sort of every touching ray, and the
         # index arrays read in place (operator_kernels.py)
         if self._mark is None:
             self._mark = np.zeros(self.t.n_receivers, bool)
         mark = self._mark
-        mark_rows_seeing(BT.indptr, BT.indices, np.ascontiguousarray(texels, np.int64), self.N, mark)
+        texels = np.ascontiguousarray(texels, np.int64)
+        taps4 = self.t._taps4
+        if taps4 is not None and int((ends - starts).sum()) * self.FORWARD_FRACTION > BT.indices.shape[0]:
+            # the texels hold most of the taps (a set whose light has spread over the level):
+            # walk the receivers' own taps instead, each until its first tap on them
+            if self._in_texels is None:
+                self._in_texels = np.zeros(self.t.n_texels + 1, bool)
+            inside = self._in_texels
+            inside[texels] = True
+            try:
+                mark_rows_tapping(self.t.B.indices, inside, 4 * self.N, mark)
+            finally:
+                inside[texels] = False
+        else:
+            mark_rows_seeing(BT.indptr, BT.indices, texels, self.N, mark)
+        rows = np.flatnonzero(mark)
+        mark[rows] = False
+        return rows.astype(np.int64)
+
+    # walk the operator forward (mark_rows_tapping) once the texels hold more than
+    # 1 / FORWARD_FRACTION of all taps; below it the transposed walk reads fewer
+    FORWARD_FRACTION = 3
+
+    def union(self, arrays) -> np.ndarray:
+        """Sorted union of receiver index arrays (``np.unique(np.concatenate(arrays))``,
+        by a mark per receiver instead of a sort)."""
+        if self._mark is None:
+            self._mark = np.zeros(self.t.n_receivers, bool)
+        mark = self._mark
+        for a in arrays:
+            mark[a] = True
         rows = np.flatnonzero(mark)
         mark[rows] = False
         return rows.astype(np.int64)
@@ -307,13 +338,13 @@ class RegionalTransport:
                 keep = np.any(new_vals > 0, axis=1)
                 supp, vals = rows[keep], new_vals[keep]
                 if k + 1 == probe_bounces:
-                    pr = np.unique(np.concatenate(touched))
+                    pr = self.union(touched)
                     probe = (pr, acc[pr].copy())
                 e = float(new_vals.sum())
                 if so_far <= 0 or e <= tolerance * so_far or supp.size == 0:
                     break
                 so_far += e
-            D = np.unique(np.concatenate(touched))
+            D = self.union(touched)
             E_tot = acc[D].copy()
         finally:
             for r in touched:

@@ -13,6 +13,10 @@ the trace (docs/transport.md "Applying the operator").
 * :func:`mark_rows_seeing` marks the receivers with a ray tapping any of some texels,
   reading the transposed operator's index arrays in place (scipy's ``BT[texels]``
   copied the selected rows, values included, before the marks were set).
+  :func:`mark_rows_tapping` marks the same receivers walking the operator forward,
+  each receiver's taps until the first one on a marked texel: when the texels are most
+  of the level nearly every receiver stops after a few taps, where the transposed walk
+  reads every tap on them.
 
 Plain loops compiled by numba (``uberbake.jit``); a receiver's result depends on its
 own rows only, so the chunking and the thread count never change it.
@@ -21,7 +25,7 @@ from __future__ import annotations
 
 from uberbake.jit import kernel
 
-__all__ = ["apply_taps", "mark_rows_seeing"]
+__all__ = ["apply_taps", "mark_rows_seeing", "mark_rows_tapping"]
 
 
 @kernel
@@ -82,3 +86,23 @@ def mark_rows_seeing(indptr, indices, texels, n_rays, mark):
             elif (q + 1) * n_rays <= ray:
                 q += 1
             mark[q] = True
+
+
+@kernel
+def mark_rows_tapping(indices, in_texels, taps_per_row, mark):
+    """``mark[r] = True`` for every receiver r with a tap on a texel where ``in_texels`` is True.
+
+    indices : (n_receivers * taps_per_row,) ``B.indices`` (receiver r's taps are
+    ``indices[r * taps_per_row:(r + 1) * taps_per_row]``); in_texels : (n_texels + 1,) bool;
+    mark : (n_receivers,) bool. The same receivers as :func:`mark_rows_seeing` on those texels.
+    """
+    n = mark.shape[0]
+    for r in range(n):
+        if mark[r]:
+            continue
+        base = r * taps_per_row
+        for p in range(base, base + taps_per_row):
+            if in_texels[indices[p]]:
+                mark[r] = True
+                break
+
