@@ -32,7 +32,11 @@ a fresh subprocess runs ``bake_stage`` and reports:
   A stage whose first bake takes under 1 s is baked 5 times in its subprocess, under 10 s
   3 times (``--runs N`` sets it): each kernel's bake time and its replay time are the least
   over the runs, each side on its own, and the stage times those of the fastest run. (One
-  run of a kernel of a few ms swung 0.7-1.3 against its replay from run to run.)
+  run of a kernel of a few ms swung 0.7-1.3 against its replay from run to run.) A stage
+  whose bake takes under 10 s is also measured in 3 subprocesses (``--processes P``): the
+  ratio still moved by more from one process to the next (furnace 0.46-1.27 with the best of
+  5 in each), so the row shown is the median process's and the column "ratio, each process"
+  lists all of them.
 
   Bounces, encode, write, rasterise are not ray stages. Embree builds a BVH on its
   first query; the benchmark's tracer warms it in its constructor (counted under
@@ -47,7 +51,7 @@ a fresh subprocess runs ``bake_stage`` and reports:
 
 Usage:
   python benchmarks/bake.py [--quick] [--quality draft] [--level-rooms 6x6] [--write-docs]
-                            [--tracemalloc] [--runs N] [--stages a.usda b.usda ...]
+                            [--tracemalloc] [--runs N] [--processes P] [--stages a.usda b.usda ...]
 ``--quick``: the four sample stages only (a few seconds). ``--write-docs`` writes the
 table into docs/bake-benchmark.md between the BENCHMARK markers.
 """
@@ -419,9 +423,9 @@ def _summary(r: dict) -> dict:
 
 def table(results: list) -> str:
     lines = ["| stage | texels | rays gather + shadow (+ not in kernels) | bake Mray/s | raw embreex Mray/s "
-             "| ratio (gather / shadow) | raw Embree Mray/s | ratio to Embree "
+             "| ratio (gather / shadow) | ratio, each process | raw Embree Mray/s | ratio to Embree "
              "| " + " | ".join(STAGE_ORDER) + " | other | total (s) | peak RSS B/texel (operator) |",
-             "|" + "---|" * (12 + len(STAGE_ORDER))]
+             "|" + "---|" * (13 + len(STAGE_ORDER))]
     for r in results:
         s = _summary(r)
         st = " | ".join(f"{r['stage_s'][k]:.3f}" if k in r["stage_s"] else "-" for k in STAGE_ORDER)
@@ -436,6 +440,7 @@ def table(results: list) -> str:
                      f"{probe} "
                      f"| {s['bake_mrays']:.2f} | {s['raw_mrays']:.2f} "
                      f"| **{s['ratio']:.2f}** ({s['ratio_gather']:.2f} / {s['ratio_shadow']:.2f}) "
+                     f"| {', '.join(f'{x:.2f}' for x in r.get('ratio_processes', [s['ratio']]))} "
                      f"| {s['direct_mrays']:.2f} | {s['ratio_direct']:.2f} "
                      f"| {st} | {r['other_s']:.3f} | {r['total_s']:.2f} | {mem} |")
     return "\n".join(lines)
@@ -461,6 +466,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also dump the raw per-stage results to this file")
     ap.add_argument("--runs", type=int, default=None,
                     help="bakes per stage, best kept (default: 5 under 1 s, 3 under 10 s, else 1)")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="subprocesses per stage, the median ratio's shown (default: 3 under 10 s, else 1)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
@@ -479,6 +486,14 @@ def main(argv=None) -> int:
     results = []
     for path, label in stages:
         r = _child(path, a.quality, False, a.runs)
+        n_proc = a.processes if a.processes is not None else (3 if r["total_s"] < 10.0 else 1)
+        if n_proc > 1:
+            # the ratio moves from one process to the next by more than within one: the row
+            # shown is the process with the median ratio, the others are listed beside it
+            runs = [r] + [_child(path, a.quality, False, a.runs) for _ in range(n_proc - 1)]
+            runs.sort(key=lambda x: _summary(x)["ratio"])
+            r = runs[len(runs) // 2]
+            r["ratio_processes"] = [_summary(x)["ratio"] for x in runs]
         if a.tracemalloc:
             r["tracemalloc_peak"] = _child(path, a.quality, True)["tracemalloc_peak"]
         r["label"] = label

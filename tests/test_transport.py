@@ -472,6 +472,31 @@ def test_gather_kernel_matches_sampling_module():
 
 
 @pytest.mark.parametrize("k", [64, 12, 7, 2])
+def test_dense_terms_l1_loop_gives_the_general_loops_bits(k):
+    # C = 5 (L1) takes the loop with its sums in scalars; a sixth channel sends the same first
+    # five through the general loop, whose channels are independent: the bits must agree
+    from uberbake.bake.error import contrast_plan
+    from uberbake.bake.gather_kernels import dense_terms
+    rng = np.random.default_rng(100 + k)
+    n = 13
+    w6 = (rng.normal(size=(n, 6, k)) * 10.0 ** rng.uniform(-6, 6, size=(n, 6, k))).astype(np.float32)
+    w5 = np.ascontiguousarray(w6[:, :5])
+    rays = np.flatnonzero(rng.random(n * k) < 0.6)
+    L = (rng.random((rays.size, 3)) * 1e4).astype(np.float32)
+    blocks, signs, _ = contrast_plan(k)
+    start = rng.normal(size=(n, 5, 3))                      # the sums add to what is there
+    res = []
+    for w in (w5, w6):
+        out = np.zeros((n, w.shape[1], 3))
+        out[:, :5] = start
+        con = np.ones((n, blocks.shape[0], 3), np.float32)
+        dense_terms(w, rays, L, blocks, signs, out, con)
+        res.append((out, con))
+    np.testing.assert_array_equal(res[0][0], res[1][0][:, :5])
+    np.testing.assert_array_equal(res[0][1], res[1][1])
+
+
+@pytest.mark.parametrize("k", [64, 12, 7, 2])
 def test_dense_terms_kernel_matches_numpy(k):
     # per-receiver sums of the emission/sky rays and their stratification contrasts, compiled,
     # against the dense numpy formulation (w @ L and error.strata_contrasts)

@@ -338,6 +338,77 @@ def sky_terms_constant(w, rays, L, blocks, signs, out, con):
 
 
 @kernel
+def _dense_terms_l1(w, rays, L, blocks, signs, out, con):
+    """``dense_terms`` for L1 SH (C = 5 channels): the receiver's 15 sums held in scalars,
+    which the compiler keeps in registers (the general loop's (C, 3) array went through
+    memory: 12.5 ns per emissive ray on the furnace). The same operations in the same order
+    as the general loop, so the same bits."""
+    n, C, k = w.shape
+    nb = con.shape[1]
+    g = blocks.shape[1] if nb else 0
+    m = rays.shape[0]
+    x = np.zeros((k, 3), np.float64)
+    r = 0
+    while r < m:
+        i = rays[r] // k
+        base = i * k
+        end = base + k
+        r0 = r
+        s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
+        s30 = s31 = s32 = s40 = s41 = s42 = 0.0
+        while r < m and rays[r] < end:
+            j = rays[r] - base
+            L0, L1, L2 = np.float64(L[r, 0]), np.float64(L[r, 1]), np.float64(L[r, 2])
+            w0 = np.float64(w[i, 0, j])
+            w1 = np.float64(w[i, 1, j])
+            w2 = np.float64(w[i, 2, j])
+            w3 = np.float64(w[i, 3, j])
+            w4 = np.float64(w[i, 4, j])
+            s00 += w0 * L0
+            s01 += w0 * L1
+            s02 += w0 * L2
+            s10 += w1 * L0
+            s11 += w1 * L1
+            s12 += w1 * L2
+            s20 += w2 * L0
+            s21 += w2 * L1
+            s22 += w2 * L2
+            s30 += w3 * L0
+            s31 += w3 * L1
+            s32 += w3 * L2
+            s40 += w4 * L0
+            s41 += w4 * L1
+            s42 += w4 * L2
+            wk = w0 * k
+            x[j, 0], x[j, 1], x[j, 2] = wk * L0, wk * L1, wk * L2
+            r += 1
+        out[i, 0, 0] += s00
+        out[i, 0, 1] += s01
+        out[i, 0, 2] += s02
+        out[i, 1, 0] += s10
+        out[i, 1, 1] += s11
+        out[i, 1, 2] += s12
+        out[i, 2, 0] += s20
+        out[i, 2, 1] += s21
+        out[i, 2, 2] += s22
+        out[i, 3, 0] += s30
+        out[i, 3, 1] += s31
+        out[i, 3, 2] += s32
+        out[i, 4, 0] += s40
+        out[i, 4, 1] += s41
+        out[i, 4, 2] += s42
+        for b in range(nb):
+            for ch in range(3):
+                s = 0.0
+                for t in range(g):
+                    s += signs[t] * x[blocks[b, t], ch]
+                con[i, b, ch] += np.float32(s)
+        for q in range(r0, r):                # clear what this receiver set
+            j = rays[q] - base
+            x[j, 0], x[j, 1], x[j, 2] = 0.0, 0.0, 0.0
+
+
+@kernel
 def dense_terms(w, rays, L, blocks, signs, out, con):
     """Add the gather rays' dense radiance terms (emission at hits, sky at misses) to receivers.
 
@@ -355,6 +426,9 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
     m = rays.shape[0]
     if L.shape[0] == 1 and m != 1:
         sky_terms_constant(w, rays, L, blocks, signs, out, con)
+        return
+    if C == 5:
+        _dense_terms_l1(w, rays, L, blocks, signs, out, con)
         return
     x = np.zeros((k, 3), np.float64)        # the receiver's per-ray estimates (0 elsewhere)
     loc = np.zeros((C, 3), np.float64)      # its sums, added to out once
