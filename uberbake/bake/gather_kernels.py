@@ -337,6 +337,23 @@ def sky_terms_constant(w, rays, L, blocks, signs, out, con):
             x[rays[q] - base] = 0.0
 
 
+@kernel(inline="always")
+def _add_contrasts(x, blocks, signs, con, i, rays, r0, r1, base):
+    """Add receiver i's block contrasts of its per-ray estimates x (k, 3) to con[i], then
+    zero the rows of x its rays ``rays[r0:r1]`` set (``dense_terms``' per-receiver tail)."""
+    nb = con.shape[1]
+    g = blocks.shape[1] if nb else 0
+    for b in range(nb):
+        for ch in range(3):
+            s = 0.0
+            for t in range(g):
+                s += signs[t] * x[blocks[b, t], ch]
+            con[i, b, ch] += np.float32(s)
+    for q in range(r0, r1):
+        j = rays[q] - base
+        x[j, 0], x[j, 1], x[j, 2] = 0.0, 0.0, 0.0
+
+
 @kernel
 def _dense_terms_l1(w, rays, L, blocks, signs, out, con):
     """``dense_terms`` for L1 SH (C = 5 channels): the receiver's 15 sums held in scalars,
@@ -344,8 +361,6 @@ def _dense_terms_l1(w, rays, L, blocks, signs, out, con):
     memory: 12.5 ns per emissive ray on the furnace). The same operations in the same order
     as the general loop, so the same bits."""
     n, C, k = w.shape
-    nb = con.shape[1]
-    g = blocks.shape[1] if nb else 0
     m = rays.shape[0]
     x = np.zeros((k, 3), np.float64)
     r = 0
@@ -397,15 +412,7 @@ def _dense_terms_l1(w, rays, L, blocks, signs, out, con):
         out[i, 4, 0] += s40
         out[i, 4, 1] += s41
         out[i, 4, 2] += s42
-        for b in range(nb):
-            for ch in range(3):
-                s = 0.0
-                for t in range(g):
-                    s += signs[t] * x[blocks[b, t], ch]
-                con[i, b, ch] += np.float32(s)
-        for q in range(r0, r):                # clear what this receiver set
-            j = rays[q] - base
-            x[j, 0], x[j, 1], x[j, 2] = 0.0, 0.0, 0.0
+        _add_contrasts(x, blocks, signs, con, i, rays, r0, r, base)
 
 
 @kernel
@@ -421,8 +428,6 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
     (n, n_blocks, 3) float32 (skipped when con has no blocks).
     """
     n, C, k = w.shape
-    nb = con.shape[1]
-    g = blocks.shape[1] if nb else 0
     m = rays.shape[0]
     if L.shape[0] == 1 and m != 1:
         sky_terms_constant(w, rays, L, blocks, signs, out, con)
@@ -453,15 +458,7 @@ def dense_terms(w, rays, L, blocks, signs, out, con):
             for ch in range(3):
                 out[i, c, ch] += loc[c, ch]
                 loc[c, ch] = 0.0
-        for b in range(nb):
-            for ch in range(3):
-                s = 0.0
-                for t in range(g):
-                    s += signs[t] * x[blocks[b, t], ch]
-                con[i, b, ch] += np.float32(s)
-        for q in range(r0, r):                # clear what this receiver set
-            j = rays[q] - base
-            x[j, 0], x[j, 1], x[j, 2] = 0.0, 0.0, 0.0
+        _add_contrasts(x, blocks, signs, con, i, rays, r0, r, base)
 
 
 @kernel
