@@ -283,3 +283,35 @@ def test_describe_bake_lists_probe_receivers(dyn):
         assert per[c.path]["llgReceivers"] == c.probes.n_llg and per[c.path]["glgReceivers"] == c.probes.n_glg
     assert "GLG" in format_bake(d)
     assert d["stats"]["setProbeReceivers"]["/World/Sets/S0"]["glg"] == rep.contributions[0].probes.n_glg
+
+
+def test_probe_operator_apply_matches_scipy_and_ignores_chunks_and_threads(monkeypatch):
+    # the compiled apply (operator_kernels.apply_csr_rows) against scipy's B[rows] @ L and the
+    # einsum it replaced, on rays with 0-4 taps (duplicates merged, empty rows), any probes
+    from uberbake.bake.probe_sets import ProbeOperator
+
+    rng = np.random.default_rng(17)
+    P, N, T = 37, 24, 500
+    chunks = []
+    for r0 in range(0, P * N, 100):
+        m = min(100, P * N - r0)
+        c = rng.integers(-1, T, size=(m, 4)).astype(np.int32)
+        c[rng.random(m) < 0.2] = -1                     # rays that tap nothing
+        c[:, 1] = np.where(rng.random(m) < 0.3, c[:, 0], c[:, 1])   # repeated texels
+        w = rng.random((m, 4)).astype(np.float32)
+        chunks.append((r0, c, w, rng.normal(size=(m, 4)).astype(np.float32)))
+    op = ProbeOperator.from_chunks(chunks, n_probes=P, n_rays=N, n_texels=T)
+    L_out = rng.random((T, 3)) * 10.0 ** rng.uniform(-3, 3, size=(T, 1))
+    L_out[rng.random(T) < 0.5] = 0.0
+    probes = np.sort(rng.choice(P, 20, replace=False))
+    rr = (probes[:, None] * N + np.arange(N)[None, :]).ravel()
+    Lr = np.asarray(op.B[rr] @ L_out.astype(np.float32), np.float64).reshape(probes.size, N, 3)
+    ref = np.einsum("knj,knc->kjc", op.Y[rr].reshape(probes.size, N, 4).astype(np.float64), Lr)
+    got = op.apply(probes, L_out)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-9 * np.abs(ref).max())
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("UBERBAKE_THREADS", threads)
+        np.testing.assert_array_equal(op.apply(probes, L_out), got)
+        np.testing.assert_array_equal(op.apply(probes[::-1], L_out), got[::-1])
+    one = np.concatenate([op.apply(probes[i:i + 1], L_out) for i in range(probes.size)])
+    np.testing.assert_array_equal(one, got)

@@ -10,6 +10,9 @@ the trace (docs/transport.md "Applying the operator").
   for any receivers in one pass, where scipy's ``B @ L`` followed by a batched
   ``np.matmul`` made two (and a (rays, 3) temporary). The tap sum is float32 in tap
   order, as scipy's ``csr_matvecs`` does it; the ray sum is float64.
+* :func:`apply_csr_rows` does the same for the probe operator (any number of taps a ray,
+  SH weights per ray), where scipy's row selection ``B[rows]`` copied the rows and
+  ``np.einsum`` took most of the light sets' probe bounces.
 * :func:`mark_rows_seeing` marks the receivers with a ray tapping any of some texels,
   reading the transposed operator's index arrays in place (scipy's ``BT[texels]``
   copied the selected rows, values included, before the marks were set).
@@ -23,9 +26,11 @@ own rows only, so the chunking and the thread count never change it.
 """
 from __future__ import annotations
 
+import numpy as np
+
 from uberbake.jit import kernel
 
-__all__ = ["apply_taps", "mark_rows_seeing", "mark_rows_tapping"]
+__all__ = ["apply_csr_rows", "apply_taps", "mark_rows_seeing", "mark_rows_tapping"]
 
 
 @kernel
@@ -106,3 +111,42 @@ def mark_rows_tapping(indices, in_texels, taps_per_row, mark):
                 mark[r] = True
                 break
 
+
+
+@kernel
+def apply_csr_rows(indptr, indices, data, Y, L, probes, n_rays, out):
+    """Probes ``probes`` of the probe operator (``probe_sets.ProbeOperator``) applied to ``L``.
+
+    indptr, indices, data : ``B``'s csr arrays (row = probe * n_rays + ray, any number of taps,
+        float32 values); Y : (n_rays_total, C) float32 SH weights per ray; L : (n_texels, 3)
+        float32 radiance; probes : (k,) int64; out : (k, C, 3) float64, written with
+        ``out[i, c] = sum_j Y[ray_j, c] * sum_t B[ray_j, t] L[t]`` over the probe's rays.
+    The tap sum is float32 in entry order (scipy's ``csr_matvecs``), the ray sum float64.
+    """
+    C = Y.shape[1]
+    for i in range(probes.shape[0]):
+        p = probes[i]
+        for c in range(C):
+            for k in range(3):
+                out[i, c, k] = 0.0
+        for j in range(n_rays):
+            ray = p * n_rays + j
+            a, b = indptr[ray], indptr[ray + 1]
+            if a == b:
+                continue
+            a0 = np.float32(0.0)
+            a1 = np.float32(0.0)
+            a2 = np.float32(0.0)
+            for t in range(a, b):
+                col = indices[t]
+                v = data[t]
+                a0 += v * L[col, 0]
+                a1 += v * L[col, 1]
+                a2 += v * L[col, 2]
+            if a0 == 0.0 and a1 == 0.0 and a2 == 0.0:
+                continue
+            for c in range(C):
+                y = np.float64(Y[ray, c])
+                out[i, c, 0] += y * a0
+                out[i, c, 1] += y * a1
+                out[i, c, 2] += y * a2

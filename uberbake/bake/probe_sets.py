@@ -118,16 +118,23 @@ class ProbeOperator:
 
     def apply(self, probes: np.ndarray, L_out: np.ndarray) -> np.ndarray:
         """(k, 4, 3) float64 SH the probes ``probes`` (k,) receive from texel radiance L_out (n_texels, 3)."""
-        probes = np.asarray(probes, np.int64)
-        N = self.n_rays
+        from uberbake.bake.operator_kernels import apply_csr_rows     # (numba: not on import)
+        from uberbake.threads import ordered_map, work_threads
+
+        probes = np.ascontiguousarray(probes, np.int64)
         L = np.ascontiguousarray(np.nan_to_num(np.asarray(L_out, np.float64)), np.float32)
-        out = np.zeros((probes.size, 4, 3))
-        step = max(1, _CHUNK_RAYS // N)
-        for a in range(0, probes.size, step):
-            p = probes[a:a + step]
-            rr = (p[:, None] * N + np.arange(N)[None, :]).ravel()
-            Lr = np.asarray(self.B[rr] @ L, np.float64).reshape(p.size, N, 3)
-            out[a:a + p.size] = np.einsum("knj,knc->kjc", self.Y[rr].reshape(p.size, N, 4).astype(np.float64), Lr)
+        out = np.empty((probes.size, self.Y.shape[1], 3))
+        B = self.B
+        # one compiled pass per chunk of probes (a probe's value depends on its rows only, so
+        # chunks and threads change no bit); scipy's B[rows] @ L and an einsum before
+        step = max(64, -(-probes.size // (4 * work_threads())))
+
+        def run(a):
+            apply_csr_rows(B.indptr, B.indices, B.data, self.Y, L, probes[a:a + step], self.n_rays,
+                           out[a:a + step])
+
+        for _ in ordered_map(run, range(0, probes.size, step)):
+            pass
         return out
 
     def gather(self, texels: np.ndarray, values: np.ndarray):
