@@ -793,6 +793,80 @@ def test_regional_solve_matches_dense_series(furnace, probe_bounces):
     assert (reg._acc == 0).all() and (reg._scratch() == 0).all()      # scratch left clean
 
 
+def test_prune_threshold_leaves_at_most_the_share_unpropagated():
+    from uberbake.bake.lightsets import prune_threshold
+    v = np.array([1.0, 1e-2, 1e-4, 1e-4, 1e-6, 1e-9, 1e-12])
+    # below 1e-3 of the max: 2e-4 + 1e-6 + ... = 2.01e-4 of a total ~1.0102
+    assert prune_threshold(v, 1e-3) == pytest.approx(1e-3)
+    assert prune_threshold(v, 2e-4) == pytest.approx(1e-3) and prune_threshold(v, 1e-5) == pytest.approx(1e-4)
+    assert prune_threshold(v, 1e-4) == pytest.approx(1e-4)       # 1e-6 + 1e-9 + 1e-12 fit (1e-4 is not below)
+    assert prune_threshold(v, 1e-7) == pytest.approx(1e-6)       # only 1e-9 and 1e-12
+    assert prune_threshold(v, 0.0) == 0.0 and prune_threshold(np.zeros(0), 0.1) == 0.0
+    assert prune_threshold(np.full(5, 2.0), 0.5) == pytest.approx(2e-3)   # nothing below: nothing pruned
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        x = 10.0 ** rng.uniform(-14, 0, size=rng.integers(1, 400))
+        share = 10.0 ** rng.uniform(-8, -1)
+        t = prune_threshold(x, share)
+        assert x[x < t].sum() <= share * x.sum() * (1 + 1e-12)
+        assert t <= x.max() * 1e-3
+
+
+def _corridor_transport(n: int, reach: float):
+    """A synthetic operator along a line of n receivers (= texels): receiver i's two rays tap
+    texels i - 1 and i + 1 (weight 1, the other three taps on the zero column), each ray's
+    irradiance weight ``reach``, so light decays by ~reach * albedo / pi a step."""
+    import scipy.sparse as sp
+    from uberbake.bake.transport import Transport
+    N = 2
+    taps = np.full((n * N, 4), n, np.int32)
+    i = np.arange(n)
+    taps[0::2, 0] = np.maximum(i - 1, 0)
+    taps[1::2, 0] = np.minimum(i + 1, n - 1)
+    tw = np.zeros((n * N, 4), np.float32)
+    tw[:, 0] = 1.0
+    B = sp.csr_matrix((tw.ravel(), taps.ravel(), np.arange(0, 4 * n * N + 1, 4)), shape=(n * N, n + 1))
+    ray_w = np.zeros((n, 5, N), np.float32)
+    ray_w[:, 0] = reach
+    ray_w[:, 1] = reach / np.sqrt(np.pi)
+    z = np.zeros((n, 3))
+    return Transport(B=B, ray_w=ray_w, emission_E=z, emission_SH=np.zeros((n, 4, 3)), sky_E=z,
+                     sky_SH=np.zeros((n, 4, 3)), n_rays=N, rays_traced=n * N, hit_fraction=1.0, four_taps=True)
+
+
+def test_pruned_regional_solve_is_below_the_exact_one_by_at_most_its_share():
+    # along a corridor where light fades by ~0.3 a step, the exact series reaches every
+    # receiver after enough bounces; leaving each bounce's faintest share unpropagated only
+    # removes light (every operator entry and albedo is >= 0), keeps the region short, and the
+    # energy missing stays within the share asked of each bounce
+    from uberbake.bake.lightsets import RegionalTransport
+    n = 400
+    tr = _corridor_transport(n, 0.5)
+    albedo = np.full((n, 3), 0.6 * np.pi)
+    reg = RegionalTransport(tr)
+    rows0 = np.array([200])
+    E0 = np.array([[1.0, 1e-3, 1e3]])
+    K = 60
+    exact = reg.solve(albedo, rows0, E0, max_bounces=K, tolerance=0.0)
+    assert exact[0].size == 121                      # 60 bounces: 60 steps each way
+    full = np.zeros((n, 3))
+    full[exact[0]] = exact[1]
+    sizes = []
+    for share in (1e-9, 1e-6, 1e-3):
+        D, E_tot = reg.solve(albedo, rows0, E0, max_bounces=K, tolerance=0.0, prune=share)[:2]
+        got = np.zeros((n, 3))
+        got[D] = E_tot
+        assert np.all(got <= full * (1 + 1e-12))
+        assert np.all(got[D] > 0)
+        missing = (full - got).sum() / full.sum()
+        assert missing <= K * share
+        sizes.append(D.size)
+    assert 121 > sizes[0] > sizes[1] > sizes[2]      # the fainter the cut, the longer the reach
+    np.testing.assert_array_equal(reg.solve(albedo, rows0, E0, max_bounces=K, tolerance=0.0, prune=0.0)[1],
+                                  exact[1])
+    assert (reg._acc == 0).all() and (reg._scratch() == 0).all()
+
+
 def test_compiled_apply_matches_scipy_and_ignores_rows_and_threads(furnace, monkeypatch):
     """operator_kernels.apply_taps against scipy's B @ L and the batched matmul it replaced
     (float32 rounding apart), and the same bits whatever rows are asked and on any thread count."""

@@ -25,6 +25,9 @@ import numpy as np
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 CULL = 1e-6
+# share of each bounce's energy a set's solve may leave unpropagated, as a fraction of the set's
+# uberbake:maxDroppedEnergy (RegionalTransport.solve's ``prune``; docs/lightsets.md)
+PRUNE_SHARE = 0.01
 
 
 @dataclass
@@ -206,6 +209,24 @@ def select_receivers(lum: np.ndarray, threshold: float, max_dropped: float):
     return mask, thr, dropped
 
 
+def prune_threshold(values: np.ndarray, share: float) -> float:
+    """The largest of ``max(values) * 10^-k`` (k = 3 .. 15) below which ``values`` (> 0) sum to
+    at most ``share`` of their total; 0 when none does (nothing is pruned)."""
+    v = np.asarray(values, np.float64)
+    if v.size == 0 or not share > 0.0:
+        return 0.0
+    total = float(v.sum())
+    top = float(v.max())
+    if not (total > 0.0 and np.isfinite(total)):
+        return 0.0
+    budget = share * total
+    for k in range(3, 16):
+        t = top * 10.0 ** -k
+        if float(v[v < t].sum()) <= budget:
+            return t
+    return 0.0
+
+
 class RegionalTransport:
     """Bounces of a regional contribution through the base operator, touching only its region.
 
@@ -306,9 +327,16 @@ class RegionalTransport:
         finally:
             L[texels] = 0.0
 
-    def solve(self, albedo, rows0, E0, *, max_bounces: int, tolerance: float, probe_bounces: int = 2):
+    def solve(self, albedo, rows0, E0, *, max_bounces: int, tolerance: float, probe_bounces: int = 2,
+              prune: float = 0.0):
         """Series expansion of a contribution's own direct light E0 (m, 3) on receivers
         ``rows0`` (sorted, unique; zero elsewhere), touching only the rows it reaches.
+
+        prune : share of each bounce's energy that may stay where it landed instead of
+            bouncing on: the faintest receivers of the bounce, whose values sum to at most
+            ``prune`` times its energy, keep their value but are not propagated further
+            (``prune_threshold``). 0 = the exact series. A small share keeps a set's region
+            from spreading over the level through light leaks of 1e-4 of its energy.
 
         Returns (D (k,) sorted rows reached, E_total (k, 3), E_probe (k, 3) direct +
         probe_bounces bounces, L_out (k, 3), bounces_done); zero on every row not in D.
@@ -336,6 +364,9 @@ class RegionalTransport:
                 acc[rows] += new_vals
                 touched.append(rows)
                 keep = np.any(new_vals > 0, axis=1)
+                if prune > 0.0 and keep.any():
+                    lum = new_vals.sum(axis=1)
+                    keep &= lum >= prune_threshold(lum[keep], prune)
                 supp, vals = rows[keep], new_vals[keep]
                 if k + 1 == probe_bounces:
                     pr = self.union(touched)
@@ -431,7 +462,8 @@ def bake_light_set(scene, set_index: int, ctx, settings, *, seed_key: int, light
     reg = ctx.regional()
     D, E_tot, E_probe, L_out, done = reg.solve(tex.albedo, rows_s, src, max_bounces=settings.max_bounces,
                                                tolerance=settings.bounce_tolerance,
-                                               probe_bounces=min(2, settings.max_bounces))
+                                               probe_bounces=min(2, settings.max_bounces),
+                                               prune=PRUNE_SHARE * float(ls.max_dropped_energy))
     E_r_D = _on(rows_r, E_r, D)
     lum = (E_probe - E_r_D) @ LUMA
     mask, thr, dropped = select_receivers(lum, ls.receiver_threshold, ls.max_dropped_energy)
