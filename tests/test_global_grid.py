@@ -76,6 +76,44 @@ def test_tet_mesh_is_valid(crate_grid):
     assert np.allclose(got, 1.0 + q @ a, atol=1e-9)
 
 
+def _sorted_tets(t):
+    return {tuple(sorted(r)) for r in np.asarray(t).tolist()}
+
+
+def test_delaunay_without_qz_gives_scipys_tets_on_coplanar_bound_layers():
+    """The GLG's qhull options drop Qz (6x faster on the coplanar layers of probes clipped onto
+    a bound face); the tetrahedra are those of scipy's default options."""
+    import scipy.spatial
+    from uberbake.probes.global_grid import DELAUNAY_OPTIONS, _delaunay
+
+    assert "Qz" not in DELAUNAY_OPTIONS.split()
+    rng = np.random.default_rng(4)
+    g = np.stack(np.meshgrid(*[np.arange(n, dtype=float) for n in (9, 8, 5)], indexing="ij"), -1).reshape(-1, 3)
+    p = np.clip(g + rng.uniform(-0.02, 0.02, g.shape), 0.02, np.array([8, 7, 4]) - 0.02)   # as placed
+    assert (p[:, 2] == 0.02).sum() == 72                                       # a coplanar floor layer
+    t = _delaunay(p)
+    assert t.dtype == np.int32 and t.shape[1] == 4
+    assert _sorted_tets(t) == _sorted_tets(scipy.spatial.Delaunay(p).simplices)
+
+
+def test_delaunay_falls_back_to_scipys_default_options(monkeypatch):
+    import scipy.spatial
+    from uberbake.probes import global_grid as gg
+
+    real, seen = scipy.spatial.Delaunay, []
+
+    def fake(points, qhull_options=None):
+        seen.append(qhull_options)
+        if qhull_options is not None:
+            raise scipy.spatial.QhullError("QH6154 qhull precision error (test)")
+        return real(points)
+    monkeypatch.setattr(scipy.spatial, "Delaunay", fake)
+    p = np.random.default_rng(5).uniform(0, 1, (40, 3))
+    t = gg._delaunay(p)
+    assert seen == [gg.DELAUNAY_OPTIONS, None]
+    assert _sorted_tets(t) == _sorted_tets(real(p).simplices)
+
+
 def test_visibility_stops_leaking_through_thin_wall(two_rooms):
     g = two_rooms
     P = g.positions

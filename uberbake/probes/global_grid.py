@@ -14,6 +14,7 @@ Structure and rules (docs/probes.md has the full story and the measured figures)
   and moved just past the nearest back face, or dropped when still inside or
   when the move lands on top of another probe.
 * **Tetrahedralisation.** ``scipy.spatial.Delaunay`` over the probe positions
+  (qhull options ``DELAUNAY_OPTIONS``: scipy's default less Qz)
   (``method='delaunay'``, the default). ``method='tetwild'`` uses pytetwild's
   geometry-conforming background mesh (vertices = probes) clipped to the
   volume; it was measured and rejected as default (uniform edge length, probes
@@ -162,6 +163,26 @@ def push_out_of_geometry(tracer, positions: np.ndarray, rng: np.random.Generator
         still, _, _, _ = test(ins)
         keep[ins[still]] = False
     return pos, keep, moved
+
+
+#: qhull options of the GLG's Delaunay: scipy's default for 3-d input ("Qbb Qc Qz Q12") less
+#: ``Qz``. Qz adds a point at infinity against precision errors with cospherical sites, which
+#: the 2% jitter already rules out; with it, the large coplanar layers of probes clipped onto a
+#: bound face (a level's floor and ceiling when the volume hugs them) took qhull 6x longer: the
+#: 6x6 generated level's 58k probes 12.6 s against 2.1 s, the same tetrahedra (docs/probes.md).
+DELAUNAY_OPTIONS = "Qbb Qc Q12"
+
+
+def _delaunay(pos: np.ndarray) -> np.ndarray:
+    """(m, 4) int32 Delaunay tetrahedra of the probes: qhull with ``DELAUNAY_OPTIONS``, and
+    scipy's default options (with Qz) if that fails."""
+    import scipy.spatial
+
+    try:
+        d = scipy.spatial.Delaunay(pos, qhull_options=DELAUNAY_OPTIONS)
+    except scipy.spatial.QhullError:
+        d = scipy.spatial.Delaunay(pos)
+    return d.simplices.astype(np.int32)
 
 
 def _drop_crowded(pos, keep, moved, min_dist):
@@ -479,7 +500,7 @@ def build_global_grid(scene, volume, tracer, *, rng: np.random.Generator, method
                 prim=volume.path)
         import scipy.spatial
         try:
-            tets = scipy.spatial.Delaunay(pos).simplices.astype(np.int32)
+            tets = _delaunay(pos)
         except (scipy.spatial.QhullError, ValueError) as e:
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise BakeInputError(
