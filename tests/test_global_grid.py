@@ -114,6 +114,35 @@ def test_delaunay_falls_back_to_scipys_default_options(monkeypatch):
     assert _sorted_tets(t) == _sorted_tets(real(p).simplices)
 
 
+def test_visibility_and_inside_test_ignore_chunks_and_threads(monkeypatch):
+    """compute_face_visibility and push_out_of_geometry run their rays in chunks on the worker
+    threads: one chunk on one thread and many small chunks on three give the same bits."""
+    from uberbake.probes import global_grid as gg
+
+    meshes = [make_mesh("/Room", *_inward((0, 0, 0), (8, 4, 3))),
+              make_mesh("/Wall", *box((3.95, 0, 0), (4.05, 4, 3)))]
+    tracer = RayTracer(scene_from_meshes(meshes).tri_vertices)
+    rng = np.random.default_rng(2)
+    pos = rng.uniform((0.1, 0.1, 0.1), (7.9, 3.9, 2.9), (300, 3))
+    pos[:20, 0] = 4.0                                            # inside the wall: moved out
+    from scipy.spatial import Delaunay
+    tets = Delaunay(pos).simplices
+    sb = sample_lattice(3)
+
+    def run(threads, vis_chunk, inside_chunk):
+        monkeypatch.setenv("UBERBAKE_THREADS", str(threads))
+        monkeypatch.setattr(gg, "_VIS_CHUNK", vis_chunk)
+        monkeypatch.setattr(gg, "_INSIDE_CHUNK", inside_chunk)
+        vis = gg.compute_face_visibility(tracer, pos, tets, sb)
+        return vis, gg.push_out_of_geometry(tracer, pos, np.random.default_rng(9), margin=0.05)
+
+    v1, (p1, k1, m1) = run(1, 1 << 30, 1 << 30)
+    v3, (p3, k3, m3) = run(3, 4 * 20 * 7, 32 * 11)
+    assert (v1 != v1.max()).any() and m1[:20].all()              # the wall blocks; its probes move out
+    assert np.array_equal(v1, v3)
+    assert np.array_equal(p1, p3) and np.array_equal(k1, k3) and np.array_equal(m1, m3)
+
+
 def test_visibility_stops_leaking_through_thin_wall(two_rooms):
     g = two_rooms
     P = g.positions

@@ -58,6 +58,12 @@ _SHELL_FACTOR = 5.5
 INSIDE_RAYS = 32
 BACKFACE_FRACTION = 0.25
 _RAY_CHUNK = 1 << 20
+#: Shadow rays per chunk of ``compute_face_visibility`` (chunks run on the worker threads; ~100
+#: bytes of temporaries a ray, so two threads in flight hold ~80 MB).
+_VIS_CHUNK = 1 << 18
+#: Rays per chunk of ``push_out_of_geometry``'s inside test (on the worker threads; the
+#: directions are drawn before, in the calling thread, so results do not depend on it).
+_INSIDE_CHUNK = 1 << 17
 
 
 # -- shared placement helpers (also used by local_grid) --------------------------------------
@@ -122,25 +128,43 @@ def push_out_of_geometry(tracer, positions: np.ndarray, rng: np.random.Generator
     if p == 0 or tracer.n_triangles == 0:
         return pos, keep, moved
 
+    from ..threads import ordered_map
+
+    per = max(1, _INSIDE_CHUNK // n_rays)              # probes per chunk on the worker threads
+
     def test(idx):
-        d, _ = uniform_sphere(stratified_2d(idx.size, n_rays, rng))            # (k, r, 3)
-        o = np.repeat(pos[idx], n_rays, axis=0)
-        d = d.reshape(-1, 3)
-        h = tracer.intersect(o, d)
-        ng = h.ng.astype(np.float64)
-        facing_away = h.hit & (np.einsum("ij,ij->i", d, ng) > 0)
-        # a probe lying exactly on a surface (a wall, an edge, a corner) touches the
-        # surfaces it sits on at t ~ 0; those hits are handled by stepping off them
-        near = h.t.astype(np.float64) <= 4.0 * tracer.epsilon(o)
-        back = facing_away & ~near
-        frac = back.reshape(idx.size, n_rays).mean(1)
-        t = np.where(back, h.t.astype(np.float64), np.inf).reshape(idx.size, n_rays)
-        j = np.argmin(t, axis=1)
-        nb = facing_away & near
-        nrm = ng / np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-30)
-        push = (nrm * nb[:, None]).reshape(idx.size, n_rays, 3).sum(1)
-        return (frac > backface_fraction, t[np.arange(idx.size), j],
-                d.reshape(idx.size, n_rays, 3)[np.arange(idx.size), j], push)
+        dirs, _ = uniform_sphere(stratified_2d(idx.size, n_rays, rng))         # (k, r, 3), drawn here
+        inside = np.empty(idx.size, bool)
+        t_min = np.empty(idx.size)
+        d_min = np.empty((idx.size, 3))
+        push = np.empty((idx.size, 3))
+
+        def part(a):
+            """Probes a..b of idx: their rays traced, their rows of the outputs written."""
+            b = min(idx.size, a + per)
+            k = b - a
+            o = np.repeat(pos[idx[a:b]], n_rays, axis=0)
+            d = dirs[a:b].reshape(-1, 3)
+            h = tracer.intersect(o, d)
+            ng = h.ng.astype(np.float64)
+            facing_away = h.hit & (np.einsum("ij,ij->i", d, ng) > 0)
+            # a probe lying exactly on a surface (a wall, an edge, a corner) touches the
+            # surfaces it sits on at t ~ 0; those hits are handled by stepping off them
+            near = h.t.astype(np.float64) <= 4.0 * tracer.epsilon(o)
+            back = facing_away & ~near
+            frac = back.reshape(k, n_rays).mean(1)
+            t = np.where(back, h.t.astype(np.float64), np.inf).reshape(k, n_rays)
+            j = np.argmin(t, axis=1)
+            nb = facing_away & near
+            nrm = ng / np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-30)
+            inside[a:b] = frac > backface_fraction
+            t_min[a:b] = t[np.arange(k), j]
+            d_min[a:b] = d.reshape(k, n_rays, 3)[np.arange(k), j]
+            push[a:b] = (nrm * nb[:, None]).reshape(k, n_rays, 3).sum(1)
+
+        for _ in ordered_map(part, range(0, idx.size, per)):
+            pass
+        return inside, t_min, d_min, push
 
     idx = np.arange(p)
     # 1. probes on surfaces step off them, to the front side of every surface they touch
@@ -375,10 +399,14 @@ def compute_face_visibility(tracer, positions: np.ndarray, tets: np.ndarray, sam
     out = np.zeros((m, 4), np.uint64)
     if m == 0:
         return out
+    from ..threads import ordered_map
+
     per = 4 * K
-    step = max(1, _RAY_CHUNK // per)
+    step = max(1, _VIS_CHUNK // per)
     weights = (np.uint64(1) << np.arange(K, dtype=np.uint64))
-    for s in range(0, m, step):
+
+    def chunk(s):
+        """Trace tets s..s+step; writes only their rows of ``out``."""
         e = min(m, s + step)
         corners = positions[tets[s:e]]                                   # (b, 4, 3)
         samples = np.einsum("kj,bjc->bkc", sample_bary, corners)         # (b, K, 3)
@@ -389,6 +417,11 @@ def compute_face_visibility(tracer, positions: np.ndarray, tets: np.ndarray, sam
         occ = tracer.occluded(o, d, tfar=L * (1.0 - 1e-6))
         vis = (~occ).reshape(e - s, 4, K)
         out[s:e] = (vis.astype(np.uint64) * weights).sum(-1, dtype=np.uint64)
+        return e
+
+    # chunks on the worker threads (numpy and the Embree call let go of the GIL); each tet's
+    # rays are its own, so the masks are the same for any chunking or thread count
+    for e in ordered_map(chunk, range(0, m, step)):
         if progress is not None:
             progress(e / m)
     return out
