@@ -315,3 +315,48 @@ def test_probe_operator_apply_matches_scipy_and_ignores_chunks_and_threads(monke
         np.testing.assert_array_equal(op.apply(probes[::-1], L_out), got[::-1])
     one = np.concatenate([op.apply(probes[i:i + 1], L_out) for i in range(probes.size)])
     np.testing.assert_array_equal(one, got)
+
+
+def _scipy_operator_B(chunks, R, T):
+    """The probe operator's B as ProbeOperator.from_chunks built it before its kernels: a COO
+    of the kept taps through scipy, duplicates summed."""
+    import scipy.sparse as sp
+    rows, cols, vals = [], [], []
+    for r0, c, w, _ in chunks:
+        ok = (c >= 0) & (w > 0)
+        rr = np.broadcast_to((r0 + np.arange(c.shape[0], dtype=np.int64))[:, None], c.shape)
+        rows.append(rr[ok])
+        cols.append(c[ok].astype(np.int64))
+        vals.append(w[ok].astype(np.float32))
+    B = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(R, T),
+                      dtype=np.float32)
+    B.sum_duplicates()
+    return B
+
+
+def test_probe_operator_csr_is_scipys_to_the_bit():
+    """from_chunks builds B's CSR arrays in a compiled pass: the same indptr, indices and data
+    (float32 sums of two, three and four equal taps in scipy's order) as the COO route."""
+    from uberbake.bake.probe_sets import ProbeOperator
+
+    rng = np.random.default_rng(23)
+    P, N, T = 41, 16, 60
+    chunks = []
+    for r0 in range(0, P * N - 37, 113):               # the last 37 rays: in no chunk (empty rows)
+        m = min(113, P * N - 37 - r0)
+        c = rng.integers(-1, T, size=(m, 4)).astype(np.int32)
+        for k in (1, 2, 3):                            # runs of 2-4 equal columns, in any tap
+            c[:, k] = np.where(rng.random(m) < 0.4, c[:, rng.integers(0, k)], c[:, k])
+        w = (rng.random((m, 4)) * 10.0 ** rng.uniform(-8, 1, (m, 4))).astype(np.float32)
+        w[rng.random((m, 4)) < 0.1] = 0.0              # dropped: no weight
+        w[rng.random((m, 4)) < 0.02] = np.nan          # dropped as by numpy's mask
+        chunks.append((r0, c, w, rng.normal(size=(m, 4)).astype(np.float32)))
+    op = ProbeOperator.from_chunks(chunks, n_probes=P, n_rays=N, n_texels=T)
+    ref = _scipy_operator_B(chunks, P * N, T)
+    B = op.B
+    assert B.shape == ref.shape and B.has_canonical_format
+    assert B.indptr.dtype == ref.indptr.dtype and B.indices.dtype == ref.indices.dtype
+    np.testing.assert_array_equal(B.indptr, ref.indptr)
+    np.testing.assert_array_equal(B.indices, ref.indices)
+    np.testing.assert_array_equal(B.data.view(np.uint32), ref.data.view(np.uint32))
+    assert (np.diff(ref.indptr) < 4).any() and (ref.indptr[-1] > 0)

@@ -13,6 +13,8 @@ the trace (docs/transport.md "Applying the operator").
 * :func:`apply_csr_rows` does the same for the probe operator (any number of taps a ray,
   SH weights per ray), where scipy's row selection ``B[rows]`` copied the rows and
   ``np.einsum`` took most of the light sets' probe bounces.
+* :func:`sorted_tap_rows` builds the probe operator's CSR arrays
+  from the gather's footprints, the same bits as scipy's COO -> CSR with summed duplicates.
 * :func:`mark_rows_seeing` marks the receivers with a ray tapping any of some texels,
   reading the transposed operator's index arrays in place (scipy's ``BT[texels]``
   copied the selected rows, values included, before the marks were set).
@@ -30,7 +32,7 @@ import numpy as np
 
 from uberbake.jit import kernel
 
-__all__ = ["apply_csr_rows", "apply_taps", "mark_rows_seeing", "mark_rows_tapping"]
+__all__ = ["apply_csr_rows", "apply_taps", "mark_rows_seeing", "mark_rows_tapping", "sorted_tap_rows"]
 
 
 @kernel
@@ -150,3 +152,54 @@ def apply_csr_rows(indptr, indices, data, Y, L, probes, n_rays, out):
                 out[i, c, 0] += y * a0
                 out[i, c, 1] += y * a1
                 out[i, c, 2] += y * a2
+
+
+
+@kernel
+def sorted_tap_rows(cols, w, r0, cnt, indptr, indices, data, fill):
+    """Rows ``r0 ..`` of a probe operator's CSR arrays, from one chunk of ray footprints.
+
+    cols (m, 4) int32 texel taps (-1 none), w (m, 4) float32/float64 their weights. Row r0 + i
+    keeps the taps with ``cols >= 0`` and ``w > 0`` as float32, in tap order, sorted by column
+    with a stable insertion sort, equal columns summed one after the other in float32: what
+    scipy's COO -> CSR conversion and ``sum_duplicates`` make of them (its per-row
+    ``std::sort`` is an insertion sort below 17 entries, and it sums duplicates sequentially),
+    so the same bits. ``fill`` False: writes the row's entry count to cnt[r0 + i]; True: writes
+    its entries to indices / data from indptr[r0 + i] (two passes, so no (R, 4) scratch).
+    """
+    sc = np.empty(4, indices.dtype)
+    sw = np.empty(4, np.float32)
+    for i in range(cols.shape[0]):
+        n = 0
+        for t in range(4):
+            c = cols[i, t]
+            if c >= 0 and w[i, t] > 0:
+                x = np.float32(w[i, t])
+                q = n                       # insert after every column <= c (stable)
+                while q > 0 and sc[q - 1] > c:
+                    sc[q] = sc[q - 1]
+                    sw[q] = sw[q - 1]
+                    q -= 1
+                sc[q] = c
+                sw[q] = x
+                n += 1
+        k = 0                               # sum runs of equal columns, in order
+        q = 0
+        while q < n:
+            c = sc[q]
+            x = sw[q]
+            q += 1
+            while q < n and sc[q] == c:
+                x += sw[q]
+                q += 1
+            sc[k] = c
+            sw[k] = x
+            k += 1
+        r = r0 + i
+        if fill:
+            p = indptr[r]
+            for q in range(k):
+                indices[p + q] = sc[q]
+                data[p + q] = sw[q]
+        else:
+            cnt[r] = k

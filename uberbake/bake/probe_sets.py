@@ -82,21 +82,28 @@ class ProbeOperator:
         """From `probes_bake._gather_probes` records: [(first ray, cols (r, 4) int32, w (r, 4), Yw (r, 4))]."""
         import scipy.sparse as sp
 
+        from uberbake.bake.operator_kernels import sorted_tap_rows     # (numba: not on import)
+
         R = int(n_probes) * int(n_rays)
         Y = np.zeros((R, 4), np.float32)
-        rows, cols, vals = [], [], []
+        # the CSR arrays straight from the taps (compiled; one pass counts each row's entries,
+        # a second writes them), the same arrays as scipy's COO -> CSR with summed duplicates
+        # (tested), without the COO's (nnz,) int64 row and column copies and its sort
+        idx = np.int32 if max(4 * R, int(n_texels)) < 2**31 - 1 else np.int64
+        cnt = np.zeros(R, idx)
+        indptr = np.zeros(R + 1, idx)
+        none_i, none_f = np.zeros(0, idx), np.zeros(0, np.float32)
+        chunks = [(int(r0), np.ascontiguousarray(c, np.int32), np.ascontiguousarray(w), yw) for r0, c, w, yw in chunks]
         for r0, c, w, yw in chunks:
-            m = c.shape[0]
-            Y[r0:r0 + m] = yw
-            ok = (c >= 0) & (w > 0)
-            rr = np.broadcast_to((r0 + np.arange(m, dtype=np.int64))[:, None], c.shape)
-            rows.append(rr[ok])
-            cols.append(c[ok].astype(np.int64))
-            vals.append(w[ok].astype(np.float32))
-        cat = (lambda a, t: np.concatenate(a) if a else np.zeros(0, t))
-        B = sp.csr_matrix((cat(vals, np.float32), (cat(rows, np.int64), cat(cols, np.int64))),
-                          shape=(R, int(n_texels)), dtype=np.float32)
-        B.sum_duplicates()
+            Y[r0:r0 + c.shape[0]] = yw
+            sorted_tap_rows(c, w, r0, cnt, indptr, none_i, none_f, False)
+        np.cumsum(cnt, out=indptr[1:])
+        nnz = int(indptr[-1])
+        indices, data = np.empty(nnz, idx), np.empty(nnz, np.float32)
+        for r0, c, w, _ in chunks:
+            sorted_tap_rows(c, w, r0, cnt, indptr, indices, data, True)
+        B = sp.csr_matrix((data, indices, indptr), shape=(R, int(n_texels)), copy=False)
+        B.has_canonical_format = True          # sorted columns, no duplicates (made so above)
         return cls(B=B, Y=Y, n_probes=int(n_probes), n_rays=int(n_rays), n_texels=int(n_texels))
 
     @property
