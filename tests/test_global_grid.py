@@ -143,6 +143,42 @@ def test_visibility_and_inside_test_ignore_chunks_and_threads(monkeypatch):
     assert np.array_equal(p1, p3) and np.array_equal(k1, k3) and np.array_equal(m1, m3)
 
 
+def _numpy_face_visibility(tracer, positions, tets, sample_bary):
+    """compute_face_visibility as numpy computed it before its kernels (the reference)."""
+    K = sample_bary.shape[0]
+    corners = positions[tets]
+    samples = np.einsum("kj,bjc->bkc", sample_bary, corners)
+    o = np.broadcast_to(corners[:, :, None, :], (len(tets), 4, K, 3)).reshape(-1, 3)
+    v = (samples[:, None, :, :] - corners[:, :, None, :]).reshape(-1, 3)
+    L = np.linalg.norm(v, axis=1)
+    occ = tracer.occluded(o, v / np.maximum(L, 1e-300)[:, None], tfar=L * (1.0 - 1e-6))
+    return ((~occ).reshape(len(tets), 4, K).astype(np.uint64) * (np.uint64(1) << np.arange(K, dtype=np.uint64))).sum(
+        -1, dtype=np.uint64)
+
+
+def test_visibility_kernels_give_numpys_masks():
+    """The masks' rays are written by probe_kernels.visibility_rays in numpy's operation order:
+    the same masks as the numpy version, on rays grazing a wall's edges and at level 5 (56
+    samples, bits past 32)."""
+    from uberbake.probes import global_grid as gg
+
+    meshes = [make_mesh("/Room", *_inward((0, 0, 0), (8, 4, 3))),
+              make_mesh("/Wall", *box((3.95, 0, 0), (4.05, 2, 2))), make_mesh("/Crate", *box((1, 1, 0), (2, 2, 1)))]
+    tracer = RayTracer(scene_from_meshes(meshes).tri_vertices)
+    rng = np.random.default_rng(6)
+    pos = np.concatenate([rng.uniform((0.1, 0.1, 0.1), (7.9, 3.9, 2.9), (250, 3)),
+                          np.array([3.9, 2.0, 2.0]) + rng.normal(0, 0.08, (50, 3))])   # near the wall's top edge
+    from scipy.spatial import Delaunay
+    tets = Delaunay(pos).simplices
+    for level in (3, 5):
+        sb = sample_lattice(level)
+        got = gg.compute_face_visibility(tracer, pos, tets, sb)
+        ref = _numpy_face_visibility(tracer, pos, tets, sb)
+        assert got.dtype == np.uint64 and (ref != ref.max()).any()
+        np.testing.assert_array_equal(got, ref)
+    assert (ref >> np.uint64(40)).any()                                  # high bits in use
+
+
 def test_visibility_stops_leaking_through_thin_wall(two_rooms):
     g = two_rooms
     P = g.positions

@@ -53,7 +53,7 @@ _OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath=False, bou
 
 # every module that defines kernels, relative to the package (tests/test_embree.py checks the list)
 KERNEL_MODULES = ("jit.py", "embree.py", "bake/gather_kernels.py", "bake/direct_kernels.py", "bake/operator_kernels.py",
-                  "usd_io/read_kernels.py")
+                  "usd_io/read_kernels.py", "probes/probe_kernels.py")
 _STAMP = "uberbake-kernels.stamp"
 
 

@@ -400,23 +400,22 @@ def compute_face_visibility(tracer, positions: np.ndarray, tets: np.ndarray, sam
     if m == 0:
         return out
     from ..threads import ordered_map
+    from .probe_kernels import visibility_masks, visibility_rays       # (numba: not on import)
 
     per = 4 * K
     step = max(1, _VIS_CHUNK // per)
-    weights = (np.uint64(1) << np.arange(K, dtype=np.uint64))
+    positions = np.asarray(positions, np.float64)
+    sample_bary = np.asarray(sample_bary, np.float64)
 
     def chunk(s):
         """Trace tets s..s+step; writes only their rows of ``out``."""
         e = min(m, s + step)
-        corners = positions[tets[s:e]]                                   # (b, 4, 3)
+        corners = np.ascontiguousarray(positions[tets[s:e]])            # (b, 4, 3)
         samples = np.einsum("kj,bjc->bkc", sample_bary, corners)         # (b, K, 3)
-        o = np.broadcast_to(corners[:, :, None, :], (e - s, 4, K, 3)).reshape(-1, 3)
-        v = (samples[:, None, :, :] - corners[:, :, None, :]).reshape(-1, 3)
-        L = np.linalg.norm(v, axis=1)
-        d = v / np.maximum(L, 1e-300)[:, None]
-        occ = tracer.occluded(o, d, tfar=L * (1.0 - 1e-6))
-        vis = (~occ).reshape(e - s, 4, K)
-        out[s:e] = (vis.astype(np.uint64) * weights).sum(-1, dtype=np.uint64)
+        n = (e - s) * per
+        o, d, tfar = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.float32)
+        visibility_rays(corners, np.ascontiguousarray(samples), o, d, tfar)   # corner -> sample rays
+        visibility_masks(tracer.occluded(o, d, tfar=tfar), out[s:e])
         return e
 
     # chunks on the worker threads (numpy and the Embree call let go of the GIL); each tet's
