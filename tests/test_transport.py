@@ -900,6 +900,25 @@ def test_rows_seeing_marks_every_receiver_with_a_ray_on_the_texels(furnace):
     assert not reg._mark.any()
 
 
+def test_rows_seeing_in_pieces_on_threads_marks_the_same_receivers(furnace, monkeypatch):
+    # the transposed walk in pieces of about equal taps, each into its own marks, OR-ed
+    from uberbake.bake.lightsets import RegionalTransport
+
+    scene, atlas, texels, tr = furnace
+    reg = RegionalTransport(tr)
+    monkeypatch.setattr(RegionalTransport, "FORWARD_FRACTION", 0)       # always the transposed walk
+    rng = np.random.default_rng(7)
+    for threads, parallel in (("1", 1 << 40), ("2", 1), ("3", 1), ("5", 1)):
+        monkeypatch.setenv("UBERBAKE_THREADS", threads)
+        monkeypatch.setattr(RegionalTransport, "PARALLEL_TAPS", parallel)
+        for m in (1, 3, 40, texels.n // 2, texels.n):
+            tx = np.sort(rng.choice(texels.n, m, replace=False))
+            rays = np.flatnonzero(np.isin(tr.B.indices.reshape(-1, 4), tx).any(axis=1))
+            np.testing.assert_array_equal(reg.rows_seeing(tx), np.unique(rays // tr.n_rays))
+            assert not reg._mark.any() and not any(m.any() for m in (reg._marks or []))
+    assert len(reg._marks) == 4
+
+
 @pytest.mark.parametrize("forward", [1e-9, 1e9])
 def test_rows_seeing_walks_forward_or_transposed_to_the_same_receivers(furnace, forward):
     # FORWARD_FRACTION 1e9: always the receivers' own taps (mark_rows_tapping); 1e-9: always

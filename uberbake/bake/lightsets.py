@@ -243,6 +243,7 @@ class RegionalTransport:
         self.BT = transport.B.T.tocsr()          # (n_texels + 1, n_rays_total)
         self._mark = None
         self._in_texels = None
+        self._marks = None                 # the extra mark arrays of _mark_seeing's pieces
         self.nbytes = int(self.BT.data.nbytes + self.BT.indices.nbytes + self.BT.indptr.nbytes)
 
     def rows_seeing(self, texels: np.ndarray) -> np.ndarray:
@@ -251,9 +252,10 @@ class RegionalTransport:
             return np.zeros(0, np.int64)
         BT = self.BT
         starts, ends = BT.indptr[texels], BT.indptr[texels + 1]
-        if int((ends - starts).sum()) == 0:
+        n_taps = int((ends - starts).sum())
+        if n_taps == 0:
             return np.zeros(0, np.int64)
-        from uberbake.bake.operator_kernels import mark_rows_seeing, mark_rows_tapping  # (numba: not on import)
+        from uberbake.bake.operator_kernels import mark_rows_tapping  # (numba: not on import)
 
         # a mark per receiver instead of np.unique: no sort of every touching ray, and the
         # index arrays read in place (operator_kernels.py)
@@ -262,7 +264,7 @@ class RegionalTransport:
         mark = self._mark
         texels = np.ascontiguousarray(texels, np.int64)
         taps4 = self.t._taps4
-        if taps4 is not None and int((ends - starts).sum()) * self.FORWARD_FRACTION > BT.indices.shape[0]:
+        if taps4 is not None and n_taps * self.FORWARD_FRACTION > BT.indices.shape[0]:
             # the texels hold most of the taps (a set whose light has spread over the level):
             # walk the receivers' own taps instead, each until its first tap on them
             if self._in_texels is None:
@@ -274,10 +276,41 @@ class RegionalTransport:
             finally:
                 inside[texels] = False
         else:
-            mark_rows_seeing(BT.indptr, BT.indices, texels, self.N, mark)
+            self._mark_seeing(texels, ends - starts, n_taps, mark)
         rows = np.flatnonzero(mark)
         mark[rows] = False
         return rows.astype(np.int64)
+
+    # above this many taps a transposed walk runs in pieces on the worker threads
+    PARALLEL_TAPS = 1 << 20
+
+    def _mark_seeing(self, texels, taps, n_taps, mark):
+        """mark_rows_seeing over ``texels`` (``taps`` (m,) their tap counts): in pieces of about
+        equal taps on the worker threads, each into a mark array of its own, OR-ed into
+        ``mark`` after (the same marks as one walk; on the 6x6 level the walk was 3.4 s of
+        the light sets on the main thread alone)."""
+        from uberbake.bake.operator_kernels import mark_rows_seeing
+        from uberbake.threads import ordered_map, work_threads
+
+        BT = self.BT
+        threads = work_threads()
+        if threads == 1 or n_taps < self.PARALLEL_TAPS:
+            mark_rows_seeing(BT.indptr, BT.indices, texels, self.N, mark)
+            return
+        cuts = np.searchsorted(np.cumsum(taps), np.arange(1, threads) * (n_taps / threads))
+        bounds = [0, *(int(c) for c in cuts), texels.size]
+        if self._marks is None or len(self._marks) < threads - 1:
+            self._marks = [np.zeros_like(mark) for _ in range(threads - 1)]
+        marks = [mark, *self._marks[:threads - 1]]
+
+        def walk(j):
+            mark_rows_seeing(BT.indptr, BT.indices, texels[bounds[j]:bounds[j + 1]], self.N, marks[j])
+
+        for _ in ordered_map(walk, range(threads), threads):
+            pass
+        for m in marks[1:]:
+            np.logical_or(mark, m, out=mark)
+            m[:] = False
 
     # walk the operator forward (mark_rows_tapping) once the texels hold more than
     # 1 / FORWARD_FRACTION of all taps; below it the transposed walk reads fewer
