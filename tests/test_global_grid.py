@@ -179,6 +179,19 @@ def test_visibility_kernels_give_numpys_masks():
     assert (ref >> np.uint64(40)).any()                                  # high bits in use
 
 
+def test_unique_lattice_rows_are_numpys():
+    from uberbake.probes.global_grid import _unique_rows
+
+    rng = np.random.default_rng(8)
+    c = rng.integers(0, 40, (3000, 3)) * rng.integers(1, 4, (3000, 1))
+    c = np.concatenate([c, c[::7], [[0, 0, 0], [2**55, 0, 1]]])            # repeats; an x past the key
+    for pts in (c[:-1], c, np.zeros((0, 3), np.int64)):                     # keyed, fallback, empty
+        u, inv = _unique_rows(pts)
+        ru, rinv = np.unique(pts, axis=0, return_inverse=True)
+        np.testing.assert_array_equal(u, ru)
+        np.testing.assert_array_equal(inv.ravel(), rinv.ravel())
+
+
 def test_visibility_stops_leaking_through_thin_wall(two_rooms):
     g = two_rooms
     P = g.positions

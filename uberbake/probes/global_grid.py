@@ -273,10 +273,26 @@ def octree_probe_points(lo, hi, min_spacing: float, max_spacing: float,
     corner_off = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
     corners = (leaves[:, None, :] + corner_off[None] * step[:, None, None]).reshape(-1, 3)
     csize = np.repeat(step, 8).astype(np.float64) * float(fine.max())
-    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
+    uniq, inv = _unique_rows(corners)
     spacing = np.full(len(uniq), np.inf)
     np.minimum.at(spacing, inv.ravel(), csize)
     return lo + uniq * fine, spacing
+
+
+def _unique_rows(corners: np.ndarray):
+    """``np.unique(corners, axis=0, return_inverse=True)`` for (n, 3) lattice points with
+    non-negative int64 coordinates, through one int64 key per point ((x * ny + y) * nz + z sorts
+    as the rows do): numpy's row-wise unique sorts structured records, ~10x slower. Falls back
+    to it when the key could overflow."""
+    if corners.shape[0] == 0 or corners.min() < 0:
+        return np.unique(corners, axis=0, return_inverse=True)
+    n = corners.max(axis=0).astype(np.float64) + 1.0
+    if n[0] * n[1] * n[2] >= 2.0 ** 62:
+        return np.unique(corners, axis=0, return_inverse=True)
+    ny, nz = int(n[1]), int(n[2])
+    key = (corners[:, 0] * ny + corners[:, 1]) * nz + corners[:, 2]
+    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    return corners[first], inv
 
 
 def sample_lattice(level: int) -> np.ndarray:
