@@ -316,6 +316,40 @@ def test_time_codes(new_stage):
     assert sc3.time_code == 3.0 and sc3.meshes[0].points[0, 2] == pytest.approx(3.0)
 
 
+def test_time_samples_in_a_referenced_or_clip_layer_are_read_at_the_earliest_time(new_stage, tmp_path):
+    """The reader reads mesh attributes at the default time only when no used layer holds a
+    time sample; samples in a referenced asset or a value clip keep the earliest-time read."""
+    from uberbake.usd_io.read import _has_time_samples
+
+    asset = new_stage("asset.usda")
+    q = unit_quad(asset, "/Q", z=7.0)                          # default z = 7 ...
+    q.GetPointsAttr().Set([(0, 0, 2), (1, 0, 2), (1, 1, 2), (0, 1, 2)], 4.0)   # ... and a sample z = 2
+    asset.SetDefaultPrim(q.GetPrim())
+    asset.Save()
+    s = new_stage("shot.usda")
+    s.DefinePrim("/World/Q").GetReferences().AddReference("./asset.usda")
+    assert _has_time_samples(s)
+    assert read_stage(s).meshes[0].points[0, 2] == pytest.approx(2.0)
+
+    clip = new_stage("clip.usda")
+    c = UsdGeom.Mesh.Define(clip, "/Q")
+    c.GetPointsAttr().Set([(0, 0, 3), (1, 0, 3), (1, 1, 3), (0, 1, 3)], 0.0)
+    clip.Save()
+    root = new_stage("clips.usda")
+    m = unit_quad(root, "/Q", z=9.0)
+    api = Usd.ClipsAPI(m.GetPrim())
+    api.SetClipAssetPaths([Sdf.AssetPath("./clip.usda")])
+    api.SetClipPrimPath("/Q")
+    api.SetClipActive([(0.0, 0)])
+    api.SetClipTimes([(0.0, 0.0)])
+    root.Save()
+    assert _has_time_samples(Usd.Stage.Open(root.GetRootLayer().identifier))
+    plain = new_stage("plain.usda")
+    unit_quad(plain, "/Q", z=5.0)
+    assert not _has_time_samples(plain)
+    assert read_stage(plain).meshes[0].points[0, 2] == pytest.approx(5.0)
+
+
 def _preview_material(s, path, diffuse=None, emissive=None, texture=None, varname="st"):
     mat = UsdShade.Material.Define(s, path)
     sh = UsdShade.Shader.Define(s, path + "/PBR")

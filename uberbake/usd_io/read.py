@@ -455,15 +455,26 @@ class _Hasher:
 # ----------------------------------------------------------------------------- reader
 
 
+def _has_time_samples(stage) -> bool:
+    """Whether any layer the stage uses (clip layers included) holds a time sample. Without
+    one, an array or token attribute has no value that depends on time (splines hold scalars
+    only)."""
+    return any(layer.ListAllTimeSamples() for layer in stage.GetUsedLayers(includeClipLayers=True))
+
+
 class _Reader:
     def __init__(self, stage, time, strict, progress):
-        from pxr import UsdGeom, UsdLux, UsdShade
+        from pxr import Usd, UsdGeom, UsdLux, UsdShade
 
         self._UsdGeom, self._UsdShade, self._MeshLightAPI = UsdGeom, UsdShade, UsdLux.MeshLightAPI
         self._left_handed, self._scheme_none = UsdGeom.Tokens.leftHanded, UsdGeom.Tokens.none
 
         self.stage = stage
         self.time = time
+        # the time the mesh attributes are read at: the default time when no layer the stage
+        # uses holds a time sample (value clips included), where every Get(time) of them gives
+        # the default value anyway and Get() is ~0.5 us cheaper a call ("Benchmark")
+        self.mesh_time = time if _has_time_samples(stage) else Usd.TimeCode.Default()
         self.strict = strict
         self.progress = progress
         self.xf = UsdGeom.XformCache(time)
@@ -871,7 +882,7 @@ class _Reader:
         ``mesh_batch``'s job, so that errors come in mesh order)."""
         UsdGeom, UsdShade = self._UsdGeom, self._UsdShade
 
-        t = self.time
+        t = self.mesh_time
         prim, names = job.prim, job.names
         get = prim.GetAttribute
         pts = get("points").Get(t) if "points" in names else None
