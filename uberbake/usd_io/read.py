@@ -528,9 +528,9 @@ class _Reader:
         imageable, mesh_t, light_api, gprim = UsdGeom.Imageable, UsdGeom.Mesh, UsdLux.LightAPI, UsdGeom.Gprim
         special = (schema.LIGHT_SET, schema.DOOR, schema.PROBE_VOLUME, schema.BAKE_SETTINGS)
         time = self.time
+        if root.IsPseudoRoot():
+            next(it, None)                 # the range starts at its root (one call, not one a prim)
         for prim in it:
-            if prim.IsPseudoRoot():
-                continue
             # purposes holds only the prims whose computed purpose is not base_purpose (so the
             # common stage without authored purposes makes no path look-ups)
             purpose = purposes.get(prim.GetPath().GetParentPath(), base_purpose) if purposes else base_purpose
