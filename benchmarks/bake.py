@@ -29,8 +29,9 @@ a fresh subprocess runs ``bake_stage`` and reports:
                     on the same ``ray_threads()`` threads;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
   ``UBERBAKE_THREADS=1`` gives the single-thread ratio.
-  A stage whose first bake takes under 1 s is baked 5 times in its subprocess, under 10 s
-  3 times (``--runs N`` sets it): each kernel's bake time and its replay time are the least
+  A stage whose first bake takes under 1 s is baked again until about 4 s are spent (5 to 25
+  times) in its subprocess, under 10 s 3 times (``--runs N`` sets it): each kernel's bake
+  time and its replay time are the least
   over the runs, each side on its own, and the stage times those of the fastest run. (One
   run of a kernel of a few ms swung 0.7-1.3 against its replay from run to run.) A stage
   whose bake takes under 10 s is also measured in 3 subprocesses (``--processes P``): the
@@ -59,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
@@ -119,12 +121,16 @@ class _PeakRSS:
 
 # -- child: one bake ------------------------------------------------------------------------
 def runs_for(first_s: float, runs: int | None) -> int:
-    """How many times a stage is baked: ``runs`` if given, else 5 for a bake under 1 s after
-    the first, 3 under 10 s, 1 above (a kernel of a few ms swung 0.7-1.3 against its replay
-    from one run to the next)."""
+    """How many times a stage is baked: ``runs`` if given, else enough bakes under 1 s to fill
+    about 4 s (5 to 25), 3 under 10 s, 1 above. A kernel of a few ms swung 0.7-1.3 against its
+    replay from one run to the next: on these VMs the speed of the second vCPU changes from
+    one half second to the next by up to 40% (docs/bake-benchmark.md, "Thirteenth session"),
+    so a 2 ms kernel and its replay need more than 5 tries each to both meet a fast moment."""
     if runs is not None:
         return max(1, runs)
-    return 5 if first_s < 1.0 else 3 if first_s < 10.0 else 1
+    if first_s < 1.0:
+        return int(min(25, max(5, math.ceil(4.0 / max(first_s, 1e-3)))))
+    return 3 if first_s < 10.0 else 1
 
 
 def run_one(stage_path: str, quality: str, use_tracemalloc: bool, runs: int | None = None) -> dict:

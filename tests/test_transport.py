@@ -674,6 +674,94 @@ def test_compiled_footprint_matches_numpy_rules():
         np.testing.assert_array_equal(status, want[2])
 
 
+def _reference_tables(atlas, texels):
+    """TexelLookup's tables built with plain numpy (the construction before the compiled one):
+    flat padded pages, then per triangle (and one row for misses) the float row
+    [corner 0 - 0.5, edge 1, edge 2, page size - 0.5] and [offset, stride, height, mapped]."""
+    valid = np.asarray(texels.valid, bool)
+    parts, offs, strides, sizes, off = [], [], [], [], 0
+    for m in texels.index_maps:
+        h, w = m.shape
+        pm = np.full((h + 2, w + 2), -1, np.int64)
+        pm[1:-1, 1:-1] = m
+        parts.append(pm.ravel()), offs.append(off), strides.append(w + 2), sizes.append((w, h))
+        off += pm.size
+    flat = np.concatenate(parts + [np.full(4, -1, np.int64)])
+    ok = flat >= 0
+    ok[ok] = valid[flat[ok]]
+    flat = np.where(ok, flat, -1).astype(np.int32)
+    tri_page = np.asarray(atlas.tri_page, np.int64)
+    uv = np.asarray(atlas.tri_uv_px, np.float32).reshape(-1, 3, 2)
+    T = tri_page.shape[0]
+    ftab = np.zeros((T + 1, 8), np.float32)
+    itab = np.zeros((T + 1, 4), np.int64)
+    itab[:, 0], itab[:, 1] = off, 2
+    mapped = tri_page >= 0
+    pg, c = tri_page[mapped], uv[mapped]
+    ftab[:T][mapped, 0:2] = c[:, 0] - 0.5
+    ftab[:T][mapped, 2:4] = c[:, 1] - c[:, 0]
+    ftab[:T][mapped, 4:6] = c[:, 2] - c[:, 0]
+    ftab[:T][mapped, 6:8] = np.asarray(sizes, np.float32)[pg] - 0.5
+    itab[:T][mapped, 0] = np.asarray(offs)[pg]
+    itab[:T][mapped, 1] = np.asarray(strides)[pg]
+    itab[:T][mapped, 2] = np.asarray(sizes)[pg, 1]
+    ftab[T, 6:8] = -0.5
+    ftab[:T][~mapped, 6:8] = -0.5
+    itab[:, 3] = np.append(mapped, False)
+    return flat, ftab, itab
+
+
+def test_texel_lookup_tables_match_numpy_construction():
+    # the compiled table builders (gather_kernels.pad_page / texel_rows) against the numpy
+    # construction: two pages of different sizes, empty and invalid texels, unmapped triangles
+    rng = np.random.default_rng(11)
+    maps = (rng.integers(-1, 60, (7, 9)).astype(np.int32), rng.integers(-1, 60, (4, 13)).astype(np.int32))
+    valid = rng.random(60) > 0.2
+    T = 50
+    tri_page = rng.integers(-1, 2, T).astype(np.int32)
+    uv = (rng.random((T, 3, 2)) * 12).astype(np.float32)
+    atlas = type("A", (), dict(tri_page=tri_page, tri_uv_px=uv))()
+    texels = type("X", (), dict(index_maps=maps, valid=valid, n=60))()
+    lk = TexelLookup(atlas, texels)
+    flat, ftab, itab = _reference_tables(atlas, texels)
+    np.testing.assert_array_equal(lk._flat, flat)
+    np.testing.assert_array_equal(lk._ftab, ftab)                    # bit for bit (float32 rounding)
+    np.testing.assert_array_equal(lk._rows[:, 4:8], itab)
+    assert lk._rows.ctypes.data % 64 == 0 and lk._rows.shape == (T + 1, 8)
+    np.testing.assert_array_equal(lk._mapped, itab[:, 3] == 1)
+    scene, atlas, texels = make_box(5, missing=(2,))                  # a real atlas, one face unmapped
+    lk = TexelLookup(atlas, texels)
+    flat, ftab, itab = _reference_tables(atlas, texels)
+    np.testing.assert_array_equal(lk._flat, flat)
+    np.testing.assert_array_equal(lk._ftab, ftab)
+    np.testing.assert_array_equal(lk._rows[:, 4:8], itab)
+
+
+def test_receiver_setup_matches_tracer_offset():
+    # the chunk's compiled set-up: origins offset exactly as RayTracer.offset, the float32 geometric
+    # normals, and the horizon flag (tilted shading normals; none for a zero normal, as for probes)
+    from uberbake.bake.gather_kernels import receiver_setup
+
+    rng = np.random.default_rng(4)
+    n = 500
+    pos = rng.normal(size=(n, 3)) * np.array([1e-3, 1.0, 3e4])[rng.integers(0, 3, n)][:, None]
+    gnm = rng.normal(size=(n, 3))
+    gnm /= np.linalg.norm(gnm, axis=1, keepdims=True)
+    nrm = gnm.copy()
+    tilt = rng.random(n) < 0.3
+    nrm[tilt] += 0.3 * rng.normal(size=(tilt.sum(), 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    gnm[:20] = 0.0                                                    # probes: no geometric normal
+    tracer = RayTracer(np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], float) * 10.0)
+    org, g32, tl = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, bool)
+    receiver_setup(pos, nrm, gnm, *tracer.epsilon_params(), org, g32, tl)
+    np.testing.assert_array_equal(org, tracer.offset(pos, gnm).astype(np.float32))
+    np.testing.assert_array_equal(g32, gnm.astype(np.float32))
+    want = ((nrm * gnm).sum(1) < 1.0 - 1e-6) & (np.abs(gnm).sum(1) > 0)
+    np.testing.assert_array_equal(tl, want)
+    assert tl.any() and not tl[:20].any()
+
+
 # -- throughput -------------------------------------------------------------------------------------
 def measure(R=48, n_rays=256, sub=1, seed=0):
     """Build a transport (one thread) and re-trace exactly the same rays with the raw tracer: embreex's own

@@ -17,6 +17,7 @@ behaviour.
 """
 from __future__ import annotations
 
+import math
 import mmap
 import os
 
@@ -41,8 +42,8 @@ def empty(shape, dtype) -> np.ndarray:
     the last view of it goes). Elsewhere (no ``MAP_PRIVATE``, or ``UBERBAKE_HUGEPAGES=1``) it
     is ``np.empty``."""
     dt = np.dtype(dtype)
-    shape = (int(shape),) if np.ndim(shape) == 0 else tuple(int(s) for s in shape)
-    nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    shape = (int(shape),) if isinstance(shape, (int, np.integer)) else tuple(int(s) for s in shape)
+    nbytes = math.prod(shape) * dt.itemsize          # (Python ints: no overflow; ~1 us, np.prod ~5)
     if nbytes < SMALL_PAGES_MIN or not _use_small_pages():
         return np.empty(shape, dt)
     m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)

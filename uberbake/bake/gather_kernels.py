@@ -21,7 +21,8 @@ from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
 from uberbake.embree import intersect_rays
 from uberbake.jit import kernel, sincos_block, uniform
 
-__all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms", "sky_terms_constant", "status_counts"]
+__all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms", "sky_terms_constant",
+           "status_counts", "pad_page", "texel_rows", "receiver_setup"]
 
 _FAR = np.float32(np.finfo(np.float32).max / 4)
 _C00, _C1 = np.float32(Y00), np.float32(Y1)
@@ -231,6 +232,96 @@ def footprints(tri, u, v, ftab, itab, flat, radius, fill, cols, w, status):
         else:
             cols[r, 0] = fill
             w[r, 0] = np.float32(0.0)
+
+
+@kernel
+def receiver_setup(pos, nrm, gnm, ulp, floor, org, gnm32, tilted):
+    """Per receiver of a chunk, what ``gather_rays`` takes besides the normals (one pass; the
+    numpy version was ~30 us of Python per chunk, which holds the GIL):
+
+    org (n, 3) float32 = pos + gnm * eps, eps = max(ulp * max_i |pos_i|, floor) (the tracer's
+    ``offset`` with ``epsilon_params()``, the same float64 operations); gnm32 (n, 3) float32
+    the geometric normals; tilted (n,) bool: the shading normal leaves the geometric
+    hemisphere (nrm . gnm < 1 - 1e-6) and gnm is not zero (a zero row, probes: no horizon
+    test). pos, nrm, gnm (n, 3) float64."""
+    lim = 1.0 - 1e-6
+    for i in range(pos.shape[0]):
+        px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
+        gx, gy, gz = gnm[i, 0], gnm[i, 1], gnm[i, 2]
+        m = abs(px)
+        ay, az = abs(py), abs(pz)
+        if not m >= ay:                   # np.max: NaN wins
+            m = ay
+        if not m >= az:
+            m = az
+        e = ulp * m
+        eps = e if (e >= floor or e != e) else floor
+        org[i, 0] = np.float32(px + gx * eps)
+        org[i, 1] = np.float32(py + gy * eps)
+        org[i, 2] = np.float32(pz + gz * eps)
+        gnm32[i, 0], gnm32[i, 1], gnm32[i, 2] = np.float32(gx), np.float32(gy), np.float32(gz)
+        d = nrm[i, 0] * gx + nrm[i, 1] * gy + nrm[i, 2] * gz
+        tilted[i] = d < lim and (abs(gx) + abs(gy) + abs(gz)) > 0.0
+
+
+@kernel
+def pad_page(m, valid, out):
+    """One atlas page of ``TexelLookup``'s flat pixel table: out ((h + 2) * (w + 2),) int32 is
+    m (h, w) int32 texel indices with a one-pixel border of -1 around it, and -1 where m is
+    empty (< 0) or its texel is not valid (valid (n,) bool)."""
+    h, w = m.shape
+    W = w + 2
+    for x in range(W):
+        out[x] = -1
+        out[(h + 1) * W + x] = -1
+    for y in range(h):
+        row = (y + 1) * W
+        out[row] = -1
+        out[row + w + 1] = -1
+        for x in range(w):
+            c = m[y, x]
+            out[row + x + 1] = c if c >= 0 and valid[c] else -1
+
+
+@kernel
+def texel_rows(tri_page, uv, offs, strides, sizes, dummy, ftab, itab):
+    """``TexelLookup``'s one 64-byte row per triangle (``footprints``' ftab / itab): for a
+    triangle on page p = tri_page[t] >= 0, ftab[t, :8] = [corner 0 px - 0.5 (2), edge 1 (2),
+    edge 2 (2), page size - 0.5 (2)] and itab[t, 4:8] = [offs[p], strides[p], page height, 1];
+    for an unmapped triangle and the extra row T (a miss) the pixel maths is 0 clamped to
+    -0.5 and the offset that of the dummy block (stride 2, height 0, mapped 0).
+
+    tri_page (T,) int32; uv (T, 3, 2) float32 pixel coordinates of the corners; offs, strides
+    (P,) int64; sizes (P, 2) float32 page (width, height); ftab (T + 1, >= 8) float32 and itab
+    (T + 1, 8) int64: two views of the same rows. The float32 differences round once, as
+    numpy's float32 arithmetic does."""
+    T = tri_page.shape[0]
+    half = np.float32(0.5)
+    for t in range(T + 1):
+        p = tri_page[t] if t < T else -1
+        if p >= 0:
+            x0, y0 = uv[t, 0, 0], uv[t, 0, 1]
+            ftab[t, 0] = x0 - half
+            ftab[t, 1] = y0 - half
+            ftab[t, 2] = uv[t, 1, 0] - x0
+            ftab[t, 3] = uv[t, 1, 1] - y0
+            ftab[t, 4] = uv[t, 2, 0] - x0
+            ftab[t, 5] = uv[t, 2, 1] - y0
+            ftab[t, 6] = sizes[p, 0] - half
+            ftab[t, 7] = sizes[p, 1] - half
+            itab[t, 4] = offs[p]
+            itab[t, 5] = strides[p]
+            itab[t, 6] = np.int64(sizes[p, 1])
+            itab[t, 7] = 1
+        else:
+            for c in range(6):
+                ftab[t, c] = np.float32(0.0)
+            ftab[t, 6] = -half
+            ftab[t, 7] = -half
+            itab[t, 4] = dummy
+            itab[t, 5] = 2
+            itab[t, 6] = 0
+            itab[t, 7] = 0
 
 
 @kernel

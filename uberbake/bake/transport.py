@@ -75,7 +75,8 @@ from uberbake import buffers
 from uberbake.bake.error import contrast_plan
 from uberbake.encode.sh import n_coeffs
 from uberbake.bake.gather_kernels import (dense_terms, emissive_hits, footprints, front_hits, gather_rays,
-                                          gather_trace, sky_terms_constant, status_counts)
+                                          gather_trace, pad_page, receiver_setup, sky_terms_constant, status_counts,
+                                          texel_rows)
 from uberbake.bake.operator_kernels import apply_taps
 from uberbake.jit import zero_non_finite
 from uberbake.threads import ordered_map, work_threads
@@ -295,59 +296,38 @@ class TexelLookup:
     """
 
     def __init__(self, atlas, texels, *, search_radius: int = 2):
-        valid = np.asarray(texels.valid, dtype=bool)
-        parts, offs, strides, sizes = [], [], [], []
+        # two compiled passes (``gather_kernels.pad_page``, ``texel_rows``): the numpy version's
+        # ~25 calls on small arrays cost ~0.1 ms a call, a third of the serial part of a small
+        # bake's gather (docs/bake-benchmark.md, "Thirteenth session")
+        valid = np.ascontiguousarray(texels.valid, dtype=bool)
+        maps = [np.ascontiguousarray(m, dtype=np.int32) for m in texels.index_maps]
+        n_pages = len(maps)
+        offs = np.empty(n_pages, np.int64)
+        strides = np.empty(n_pages, np.int64)
+        sizes = np.empty((n_pages, 2), np.float32)
         off = 0
-        for m in texels.index_maps:
-            m = np.asarray(m, dtype=np.int64)
+        for p, m in enumerate(maps):
             h, w = m.shape
-            pm = np.full((h + 2, w + 2), -1, np.int64)
-            pm[1:-1, 1:-1] = m
-            parts.append(pm.ravel())
-            offs.append(off)
-            strides.append(w + 2)
-            sizes.append((w, h))
-            off += pm.size
+            offs[p], strides[p], sizes[p] = off, w + 2, (w, h)
+            off += (h + 2) * (w + 2)
         dummy = off                       # a 2x2 block of empty pixels for unmapped hits
-        parts.append(np.full(4, -1, np.int64))
-        flat = np.concatenate(parts)
-        ok = flat >= 0
-        ok[ok] = valid[flat[ok]]
-        self._flat = np.where(ok, flat, -1).astype(np.int32)
-        tri_page = np.asarray(atlas.tri_page, dtype=np.int64)
-        uv = np.asarray(atlas.tri_uv_px, dtype=np.float32).reshape(-1, 3, 2)
+        flat = np.full(off + 4, -1, np.int32)
+        for p, m in enumerate(maps):
+            pad_page(m, valid, flat[offs[p]:offs[p] + (m.shape[0] + 2) * strides[p]])
+        self._flat = flat
+        tri_page = np.ascontiguousarray(atlas.tri_page, dtype=np.int32)
+        uv = np.ascontiguousarray(atlas.tri_uv_px, dtype=np.float32).reshape(-1, 3, 2)
         T = tri_page.shape[0]
-        ftab = np.zeros((T + 1, 8), np.float32)
-        itab = np.zeros((T + 1, 4), np.int64)
-        itab[:, 0] = dummy
-        itab[:, 1] = 2
-        mapped = tri_page >= 0
-        if mapped.any():
-            pg = tri_page[mapped]
-            c = uv[mapped]
-            ftab[:T][mapped, 0:2] = c[:, 0] - 0.5
-            ftab[:T][mapped, 2:4] = c[:, 1] - c[:, 0]
-            ftab[:T][mapped, 4:6] = c[:, 2] - c[:, 0]
-            sz = np.asarray(sizes, np.float32)[pg]
-            ftab[:T][mapped, 6:8] = sz - 0.5
-            itab[:T][mapped, 0] = np.asarray(offs, np.int64)[pg]
-            itab[:T][mapped, 1] = np.asarray(strides, np.int64)[pg]
-            itab[:T][mapped, 2] = np.asarray([h for _, h in sizes], np.int64)[pg]
-        ftab[T, 6:8] = -0.5
-        ftab[:T][~mapped, 6:8] = -0.5     # clamps every unmapped hit onto the dummy block
-        self._ftab = ftab
-        self._mapped = np.append(mapped, False)
-        itab[:, 3] = self._mapped
-        # one 64-byte row per triangle, aligned to a cache line: 8 float32 (the pixel maths) then
-        # offset, stride, height, mapped as int64, so a hit reads one line of the table
-        raw = np.zeros((T + 2) * 8, np.int64)
+        # one 64-byte row per triangle (and one for misses), aligned to a cache line: 8 float32
+        # (the pixel maths) then offset, stride, height, mapped as int64, so a hit reads one line
+        raw = np.empty((T + 2) * 8, np.int64)
         start = (-raw.ctypes.data % 64) // 8
         rows = raw[start:start + (T + 1) * 8].reshape(T + 1, 8)
-        rows.view(np.float32)[:, :8] = ftab
-        rows[:, 4:8] = itab
+        texel_rows(tri_page, uv, offs, strides, sizes, dummy, rows.view(np.float32), rows)
         self._rows = rows
-        self._itab = itab
-        self._off, self._stride, self._height = itab[:, 0], itab[:, 1], itab[:, 2]
+        self._ftab = rows.view(np.float32)[:, :8]
+        self._off, self._stride, self._height = rows[:, 4], rows[:, 5], rows[:, 6]
+        self._mapped = rows[:, 7] != 0
         self.n_triangles = T
         self.search_radius = int(search_radius)
         self.n_texels = int(texels.n)
@@ -419,12 +399,13 @@ def _gather_dirs(normals: np.ndarray, k: int, rng: np.random.Generator, cosine_f
 def _tri_emission(scene) -> np.ndarray:
     """(T + 1, 3) float32 emitted radiance of each flat triangle's material (0 for -1; row T = 0)."""
     mats = scene.materials
-    table = np.zeros((len(mats) + 1, 3), np.float32)
-    for i, m in enumerate(mats):
-        table[i] = np.asarray(m.emissive, np.float32).reshape(3)
+    table = np.zeros((len(mats) + 1, 3), np.float32)           # the last row (index -1): none
+    if mats:
+        table[:-1] = np.array([m.emissive for m in mats], np.float32).reshape(-1, 3)
     idx = np.asarray(scene.tri_material, np.int64)
-    out = table[np.where(idx >= 0, idx, len(mats))]
-    return np.vstack([out, np.zeros((1, 3), np.float32)])
+    out = np.zeros((idx.shape[0] + 1, 3), np.float32)
+    np.take(table, idx, axis=0, out=out[:-1])                   # -1 reads the last row
+    return out
 
 
 def _chunk_rays(root, s0, ga, gb, u_given, nrm, gnm32, org_pos, tilted, f_cos, sh_order, N):
@@ -485,9 +466,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
     """
     progress = progress or _noop
     t_start = time.perf_counter()
-    pos = np.asarray(receivers_pos, dtype=np.float64).reshape(-1, 3)
-    nrm = np.asarray(receivers_normal, dtype=np.float64).reshape(-1, 3)
-    gnm = nrm if receivers_geo_normal is None else np.asarray(receivers_geo_normal, np.float64).reshape(-1, 3)
+    pos = np.ascontiguousarray(receivers_pos, dtype=np.float64).reshape(-1, 3)
+    nrm = np.ascontiguousarray(receivers_normal, dtype=np.float64).reshape(-1, 3)
+    gnm = nrm if receivers_geo_normal is None else np.ascontiguousarray(receivers_geo_normal, np.float64).reshape(-1, 3)
     n = pos.shape[0]
     N = int(n_rays)
     if N <= 0:
@@ -507,12 +488,9 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
         if t > 1:     # at least _CHUNKS_PER_THREAD chunks a thread: no thread idles at the end
             chunk_receivers = min(chunk_receivers, -(-n // (_CHUNKS_PER_THREAD * t)))
     chunk = max(RNG_BLOCK, -(-int(chunk_receivers) // RNG_BLOCK) * RNG_BLOCK)
-    # receivers whose shading normal leaves the geometric hemisphere need the horizon test
-    no_geo = ~(np.abs(gnm).sum(1) > 0)
-    tilted = ~no_geo & ((nrm * gnm).sum(1) < 1.0 - 1e-6)
-    gnm32 = gnm.astype(np.float32)
     grid = _grid_shape(N)                 # stratified_2d's a x b cells (None: Latin hypercube)
-    f_cos = float(np.clip(cosine_fraction, 0.0, 1.0))
+    f_cos = min(max(float(cosine_fraction), 0.0), 1.0)
+    ulp, floor = tracer.epsilon_params()  # the ray origins' offset (``RayTracer.offset``)
 
     n_all = n * N
     big = n_all * 4 >= 2**31
@@ -558,7 +536,13 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                 brng = np.random.default_rng(np.random.SeedSequence(root, spawn_key=(b0 // RNG_BLOCK,)))
                 u_given[b0 - s0:b1 - s0] = stratified_2d(b1 - b0, N, brng)
         w = ray_w[s0:s1]
-        org_pos = tracer.offset(pos[s0:s1], gnm[s0:s1]).astype(np.float32)
+        # per chunk, on its thread (the serial part of a small bake's gather is what limits it
+        # on two threads): receivers whose shading normal leaves the geometric hemisphere need
+        # the horizon test; a zero geometric normal (probes) disables it
+        org_pos = np.empty((nr, 3), np.float32)
+        gnm32 = np.empty((nr, 3), np.float32)
+        tilted = np.empty(nr, np.bool_)
+        receiver_setup(pos[s0:s1], nrm[s0:s1], gnm[s0:s1], ulp, floor, org_pos, gnm32, tilted)
         a, b = s0 * N, s1 * N
         status = np.empty(nr * N, np.int8)
         tri_s = np.empty(nr * N, np.int64)
@@ -576,21 +560,21 @@ def build_transport(tracer, scene, atlas, texels, receivers_pos, receivers_norma
                 sky_in = (_NO_SKY, con_blocks, con_signs, _NO_SKY_ACC, _NO_SKY_CON)
             n_traced, n_hit, n_front, n_miss = gather_trace(
                 tracer._scene.handle, tracer._gid, np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1],
-                gnm32[s0:s1], org_pos, tilted[s0:s1], f_cos, sh_order, w, lookup._rows.view(np.float32),
+                gnm32, org_pos, tilted, f_cos, sh_order, w, lookup._rows.view(np.float32),
                 lookup._rows, lookup._flat, lookup.search_radius, n_tex, taps[a:b], tap_w[a:b], status, tri_s,
                 miss, miss_dirs, _SUB_RAYS, *sky_in)
             tracer._count(nr * N)
             if record is not None:          # how to make this chunk's rays again, for a replay
-                record(partial(_chunk_rays, root, s0, ga, gb, u_given, nrm[s0:s1], gnm32[s0:s1], org_pos,
-                               tilted[s0:s1], f_cos, sh_order, N))
+                record(partial(_chunk_rays, root, s0, ga, gb, u_given, nrm[s0:s1], gnm32, org_pos,
+                               tilted, f_cos, sh_order, N))
             t1, t2 = t0, time.perf_counter()          # the fused pass is counted as trace time
         else:
             miss = np.empty(nr * N, np.int64)
             dflat = np.empty((nr * N, 3), np.float32)
             org = np.empty((nr * N, 3), np.float32)
             tfar = np.empty(nr * N, np.float32)
-            n_traced = int(gather_rays(np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1], gnm32[s0:s1], org_pos,
-                                       tilted[s0:s1], f_cos, sh_order, dflat, org, tfar, w))
+            n_traced = int(gather_rays(np.uint64(root), s0, ga, gb, u_given, nrm[s0:s1], gnm32, org_pos,
+                                       tilted, f_cos, sh_order, dflat, org, tfar, w))
             t1 = time.perf_counter()
             hits = tracer.intersect(org, dflat, tfar)
             t2 = time.perf_counter()
