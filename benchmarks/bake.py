@@ -29,9 +29,9 @@ a fresh subprocess runs ``bake_stage`` and reports:
                     on the same ``ray_threads()`` threads;
     ratio         = raw time / bake ray time = bake rays/s / raw rays/s (target >= 0.8).
   ``UBERBAKE_THREADS=1`` gives the single-thread ratio.
-  A stage whose first bake takes under 1 s is baked again until about 4 s are spent (5 to 25
-  times) in its subprocess, under 10 s 3 times (``--runs N`` sets it): each kernel's bake
-  time and its replay time are the least
+  A stage whose first bake takes under 10 s is baked again until about 8 s are spent (3 to 25
+  bakes) in its subprocess (``--runs N`` sets it): each kernel's bake time and its replay
+  time are the least
   over the runs, each side on its own, and the stage times those of the fastest run. (One
   run of a kernel of a few ms swung 0.7-1.3 against its replay from run to run.) A stage
   whose bake takes under 10 s is also measured in 3 subprocesses (``--processes P``): the
@@ -121,16 +121,17 @@ class _PeakRSS:
 
 # -- child: one bake ------------------------------------------------------------------------
 def runs_for(first_s: float, runs: int | None) -> int:
-    """How many times a stage is baked: ``runs`` if given, else enough bakes under 1 s to fill
-    about 4 s (5 to 25), 3 under 10 s, 1 above. A kernel of a few ms swung 0.7-1.3 against its
+    """How many times a stage is baked: ``runs`` if given, else for a bake under 10 s enough
+    to fill about 8 s (3 to 25 bakes), 1 above. A kernel of a few ms swung 0.7-1.3 against its
     replay from one run to the next: on these VMs the speed of the second vCPU changes from
     one half second to the next by up to 40% (docs/bake-benchmark.md, "Thirteenth session"),
-    so a 2 ms kernel and its replay need more than 5 tries each to both meet a fast moment."""
+    so a kernel and its replay need more than a handful of tries each to both meet a fast
+    moment (two_rooms' gather: 26.8-34.4 ms as the least of 3 bakes, 25.5 ms of 80)."""
     if runs is not None:
         return max(1, runs)
-    if first_s < 1.0:
-        return int(min(25, max(5, math.ceil(4.0 / max(first_s, 1e-3)))))
-    return 3 if first_s < 10.0 else 1
+    if first_s < 10.0:
+        return int(min(25, max(3, math.ceil(8.0 / max(first_s, 1e-3)))))
+    return 1
 
 
 def run_one(stage_path: str, quality: str, use_tracemalloc: bool, runs: int | None = None) -> dict:
