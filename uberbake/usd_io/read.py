@@ -1202,6 +1202,9 @@ class _Reader:
             else:
                 groups.append(_handedness_groups(base, j.placements))
         world = _World(Wp, tri, tri_mat, poff, toff, wlo, whi) if simple.any() else None
+        for j in jobs:                  # let the VtArray views go while they are in cache (the
+            j.pts, j.cnt, j.idx = _EMPTY_PTS, _EMPTY_INT, _EMPTY_INT        # records hold copies)
+            j.nrm, j.uvs, j.holes = None, [], None
         return groups, world
 
     def _hash_batch(self, jobs, face_mat, A, simple, uv_hash=None):
