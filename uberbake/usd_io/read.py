@@ -535,7 +535,8 @@ class _Reader:
             # common stage without authored purposes makes no path look-ups)
             purpose = purposes.get(prim.GetPath().GetParentPath(), base_purpose) if purposes else base_purpose
             names = ()
-            if prim.IsA(imageable):
+            type_name = prim.GetTypeName()
+            if type_name == "Mesh" or prim.IsA(imageable):     # (a Mesh is Imageable: no IsA call)
                 names = prim.GetAuthoredPropertyNames()
                 if "visibility" in names or "purpose" in names:
                     img = imageable(prim)
@@ -555,7 +556,6 @@ class _Reader:
                 instances.append((prim, purpose))
                 it.PruneChildren()
                 continue
-            type_name = prim.GetTypeName()
             if type_name == "Mesh":                # (a Mesh is never a light here, as below)
                 meshes.append((prim, purpose, names))
                 continue
