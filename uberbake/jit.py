@@ -47,7 +47,7 @@ import os
 import numba
 import numpy as np
 
-__all__ = ["kernel", "sincos", "sincos_block", "uniform", "zero_non_finite"]
+__all__ = ["kernel", "sincos", "sincos_block", "uniform", "zero_non_finite", "ray_epsilon"]
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath=False, boundscheck=False)
 
@@ -148,6 +148,21 @@ def sincos_block(phi, k, sn, cs):
     angles first (scalar), then their sines and cosines here, then sample."""
     for s in range(k):
         sn[s], cs[s] = sincos(phi[s])
+
+
+@kernel(inline="always")
+def ray_epsilon(x, y, z, ulp, floor):
+    """``RayTracer.epsilon`` of the point (x, y, z) for kernels that offset ray origins:
+    max(ulp * max(|x|, |y|, |z|), floor) with ``(ulp, floor) = tracer.epsilon_params()``, the
+    same float64 operations as numpy's (a NaN coordinate gives NaN, as np.max / np.maximum)."""
+    m = abs(x)
+    ay, az = abs(y), abs(z)
+    if not m >= ay:
+        m = ay
+    if not m >= az:
+        m = az
+    e = ulp * m
+    return e if (e >= floor or e != e) else floor
 
 
 @kernel

@@ -41,7 +41,7 @@ import math
 import numpy as np
 
 from uberbake.embree import occluded_rays
-from uberbake.jit import kernel, sincos_block, uniform
+from uberbake.jit import kernel, ray_epsilon, sincos_block, uniform
 
 _PI = math.pi
 _INV_2PI = 0.5 / math.pi
@@ -827,7 +827,7 @@ def receivers_setup(points, normals, gn, ulp, floor, probe, origins):
             nn = math.sqrt((g0 * g0 + g1 * g1) + g2 * g2)
             q = nn if nn > 0.0 else 1.0
             d0, d1, d2 = g0 / q, g1 / q, g2 / q
-        e = max(ulp * max(max(abs(p0), abs(p1)), abs(p2)), floor)
+        e = ray_epsilon(p0, p1, p2, ulp, floor)
         origins[i, 0] = p0 + d0 * e
         origins[i, 1] = p1 + d1 * e
         origins[i, 2] = p2 + d2 * e

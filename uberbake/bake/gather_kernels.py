@@ -19,7 +19,7 @@ import numpy as np
 
 from uberbake.encode.sh import Y1, Y00, Y2_XY, Y20, Y22
 from uberbake.embree import intersect_rays
-from uberbake.jit import kernel, sincos_block, uniform
+from uberbake.jit import kernel, ray_epsilon, sincos_block, uniform
 
 __all__ = ["uniform", "gather_rays", "gather_trace", "front_hits", "footprints", "dense_terms", "sky_terms_constant",
            "status_counts", "pad_page", "texel_rows", "receiver_setup"]
@@ -248,14 +248,7 @@ def receiver_setup(pos, nrm, gnm, ulp, floor, org, gnm32, tilted):
     for i in range(pos.shape[0]):
         px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
         gx, gy, gz = gnm[i, 0], gnm[i, 1], gnm[i, 2]
-        m = abs(px)
-        ay, az = abs(py), abs(pz)
-        if not m >= ay:                   # np.max: NaN wins
-            m = ay
-        if not m >= az:
-            m = az
-        e = ulp * m
-        eps = e if (e >= floor or e != e) else floor
+        eps = ray_epsilon(px, py, pz, ulp, floor)
         org[i, 0] = np.float32(px + gx * eps)
         org[i, 1] = np.float32(py + gy * eps)
         org[i, 2] = np.float32(pz + gz * eps)
@@ -268,7 +261,7 @@ def receiver_setup(pos, nrm, gnm, ulp, floor, org, gnm32, tilted):
 def pad_page(m, valid, out):
     """One atlas page of ``TexelLookup``'s flat pixel table: out ((h + 2) * (w + 2),) int32 is
     m (h, w) int32 texel indices with a one-pixel border of -1 around it, and -1 where m is
-    empty (< 0) or its texel is not valid (valid (n,) bool)."""
+    empty (< 0) or its texel is not valid (valid (n,) bool; an index past it counts as not valid)."""
     h, w = m.shape
     W = w + 2
     for x in range(W):
@@ -280,7 +273,7 @@ def pad_page(m, valid, out):
         out[row + w + 1] = -1
         for x in range(w):
             c = m[y, x]
-            out[row + x + 1] = c if c >= 0 and valid[c] else -1
+            out[row + x + 1] = c if c >= 0 and c < valid.shape[0] and valid[c] else -1
 
 
 @kernel
