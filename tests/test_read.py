@@ -132,6 +132,39 @@ def test_uv_sets_indexed_and_vertex(new_stage):
     np.testing.assert_allclose(md.uv_sets["uv2"], pts_uv[md.triangles])
 
 
+
+def test_meshes_sharing_property_names_share_what_the_names_say(new_stage):
+    """The walk derives flags once per distinct list of authored property names (_Props);
+    meshes with other lists (an indexed st, a lightmap setting, a second UV set) get their own."""
+    from uberbake.usd_io.read import _Props
+
+    s = new_stage()
+    uv = [(0, 0), (1, 0), (1, 1), (0, 1)]
+    for i, (indexed, extra_uv, lm) in enumerate([(False, False, False), (False, False, False), (True, False, False),
+                                                 (False, True, False), (False, False, True)]):
+        m = unit_quad(s, f"/M{i}", z=float(i))
+        api = UsdGeom.PrimvarsAPI(m)
+        st = api.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+        st.Set(uv[::-1] if indexed else uv)
+        if indexed:
+            st.SetIndices([3, 2, 1, 0])
+        if extra_uv:
+            api.CreatePrimvar("uv2", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex).Set(uv)
+        m.CreateDisplayColorAttr([(0.2, 0.4, 0.6)])
+        if lm:
+            from uberbake.usd_io.authoring import set_lightmap_settings
+            set_lightmap_settings(m.GetPrim(), texel_density_scale=3.0)
+    scene = read_stage(s)
+    assert [sorted(m.uv_sets) for m in scene.meshes] == [["st"], ["st"], ["st"], ["st", "uv2"], ["st"]]
+    for m in scene.meshes:            # the indexed st flattens to the same corners as the plain one
+        np.testing.assert_array_equal(m.uv_sets["st"], scene.meshes[0].uv_sets["st"])
+    assert [m.texel_density_scale for m in scene.meshes] == [1.0, 1.0, 1.0, 1.0, 3.0]
+    p = _Props(("points", "primvars:displayColor", "primvars:st", "primvars:st:indices", "primvars:uv2",
+                "material:binding:preview", schema.LM_RECEIVE))
+    assert p.uv == (("primvars:st", True), ("primvars:uv2", False))
+    assert p.points and p.display_color and p.binding and not p.lm_default and not p.counts
+    assert _Props(("points", "primvars:st")).lm_default and not _Props(("points",)).binding
+
 def test_transforms_row_vector_and_flat_arrays(new_stage):
     s = new_stage()
     parent = UsdGeom.Xform.Define(s, "/P")
@@ -436,6 +469,22 @@ def test_mesh_light_is_material_emission(new_stage):
     (md,) = scene.meshes
     em = scene.materials[md.material[0]].emissive
     np.testing.assert_allclose(em, np.array([1, 0.5, 0.25]) * 12.0 / 6.0, rtol=1e-6)
+
+
+def test_mesh_light_in_a_light_set_is_reported(new_stage):
+    from uberbake.usd_io.authoring import define_light_set
+
+    s = new_stage()
+    q = unit_quad(s, "/World/Panel")
+    UsdLux.MeshLightAPI.Apply(q.GetPrim())
+    UsdLux.LightAPI(q.GetPrim()).CreateIntensityAttr(5.0)
+    unit_quad(s, "/World/Floor", z=-1.0)
+    lamp = UsdLux.SphereLight.Define(s, "/World/Lamp")
+    define_light_set(s, "/World/Sets/A", [lamp.GetPrim(), q.GetPrim()])
+    define_light_set(s, "/World/Sets/B", [lamp.GetPrim()])
+    scene = read_stage(s)
+    got = [d for d in scene.diagnostics if "cannot be switched by a light set" in d.message]
+    assert [(d.prim, d.message.split()[2]) for d in got] == [("/World/Sets/A", "/World/Panel")]
 
 
 def test_schema_prims_and_light_linking(new_stage):

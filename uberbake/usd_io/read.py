@@ -266,20 +266,55 @@ def _handedness_groups(base: dict, placements) -> list[dict]:
     return groups
 
 
+# primvars that are never UV sets (their types are fixed by UsdGeom): not read as candidates
+_NOT_UV = frozenset(("primvars:normals", "primvars:displayColor", "primvars:displayOpacity"))
+
+
+class _Props:
+    """What one list of authored property names (``GetAuthoredPropertyNames``, in USD's order)
+    says about a prim. The walk makes one per distinct list and shares it between the prims
+    that author the same properties (the meshes one tool exported do), so the per-mesh reader
+    tests flags instead of names.
+
+    uv : the ``primvars:*`` names that may be UV sets, in property order (``_NOT_UV`` and the
+    ``:indices`` names left out), each with whether its ``:indices`` is authored.
+    lm_default : none of the lightmap settings is authored (``_LM_DEFAULT`` applies).
+    binding : some name starts with ``material:binding`` (the walk's ``any_binding``).
+    """
+
+    __slots__ = ("visibility", "purpose", "binding", "points", "counts", "indices", "holes", "orientation",
+                 "subdiv", "pv_normals", "normals", "display_color", "uv", "lm_default")
+
+    def __init__(self, names):
+        have = frozenset(names)
+        self.visibility, self.purpose = "visibility" in have, "purpose" in have
+        self.binding = any(n.startswith("material:binding") for n in names)
+        self.points, self.counts, self.indices = "points" in have, "faceVertexCounts" in have, \
+            "faceVertexIndices" in have
+        self.holes, self.orientation, self.subdiv = ("holeIndices" in have, "orientation" in have,
+                                                     "subdivisionScheme" in have)
+        self.pv_normals, self.normals = "primvars:normals" in have, "normals" in have
+        self.display_color = "primvars:displayColor" in have
+        self.uv = tuple((n, n + ":indices" in have) for n in names
+                        if n.startswith("primvars:") and not n.endswith(":indices") and n not in _NOT_UV)
+        self.lm_default = _LM_SET.isdisjoint(have)
+
+
+_NO_PROPS = _Props(())
+
+
 class _MeshJob:
     """One mesh to read: the prim, where its material binding is looked up, its placements
-    [(world_from_object (4,4), instance path)], and what ``_Reader.gather_mesh`` read."""
+    [(world_from_object (4,4), instance path)], its ``_Props``, and what
+    ``_Reader.gather_mesh`` read."""
 
-    __slots__ = ("prim", "binding", "placements", "pkey", "names", "name_list", "path", "spath", "shown", "bound",
+    __slots__ = ("prim", "binding", "placements", "pkey", "props", "spath", "shown", "bound",
                  "gathered", "pts", "cnt", "idx", "holes", "left", "faceted", "nrm", "uvs", "mat", "subsets",
                  "mesh_light", "lm", "w_geo", "w_attr", "w_mat")
 
-    def __init__(self, prim, binding, placements, pkey, names):
-        self.prim, self.binding, self.placements, self.pkey = prim, binding, placements, pkey
-        self.name_list = names                   # authored property names, in USD's order
-        self.names = frozenset(names)
-        self.path = prim.GetPath()
-        self.spath = str(self.path)
+    def __init__(self, prim, binding, placements, pkey, props):
+        self.prim, self.binding, self.placements, self.pkey, self.props = prim, binding, placements, pkey, props
+        self.spath = str(prim.GetPath())
         self.shown = self.spath if binding is prim else str(binding.GetPath())
         self.bound = None
         self.gathered = False
@@ -484,11 +519,12 @@ class _Reader:
         self.texture_stats: dict[str, tuple] = {}
         self.unsupported: dict[str, list] = {}
         self.mesh_light_prims: set[str] = set()
-        self.subset_parents: set = set()          # Sdf.Path of every prim with a GeomSubset child
+        self.subset_parents: set[str] = set()     # path of every prim with a GeomSubset child
         # whether any traversed prim authors a material:binding* property; if none does (the
         # traversal visits every ancestor of every mesh and instance proxy), no mesh has a bound
         # material and ComputeBoundMaterials is skipped
         self.any_binding = False
+        self.props_cache: dict[tuple, _Props] = {}   # authored property names -> _Props (walk)
         self.mesh_hash = _MeshHash()
         self._sink: list | None = None            # where warn() goes while a mesh is being read
 
@@ -516,13 +552,14 @@ class _Reader:
         """Collect (meshes, instances, lights, others) under ``root`` honouring visibility
         (invisible prunes the subtree) and purpose (authored value, else inherited).
 
-        meshes : list of (prim, purpose, authored property names). The names (one USD call per
+        meshes : list of (prim, purpose, _Props). The authored property names (one USD call per
         imageable prim) let the mesh reader skip every Get of an attribute that is not authored.
         """
         from pxr import Usd, UsdGeom, UsdLux
 
         meshes, instances, lights, others = [], [], [], []
         purposes = {}
+        cache = self.props_cache
         it = iter(Usd.PrimRange(root, Usd.PrimDefaultPredicate))
         invisible = UsdGeom.Tokens.invisible
         imageable, mesh_t, light_api, gprim = UsdGeom.Imageable, UsdGeom.Mesh, UsdLux.LightAPI, UsdGeom.Gprim
@@ -534,22 +571,24 @@ class _Reader:
             # purposes holds only the prims whose computed purpose is not base_purpose (so the
             # common stage without authored purposes makes no path look-ups)
             purpose = purposes.get(prim.GetPath().GetParentPath(), base_purpose) if purposes else base_purpose
-            names = ()
+            props = _NO_PROPS
             type_name = prim.GetTypeName()
             if type_name == "Mesh" or prim.IsA(imageable):     # (a Mesh is Imageable: no IsA call)
-                names = prim.GetAuthoredPropertyNames()
-                if "visibility" in names or "purpose" in names:
+                key = tuple(prim.GetAuthoredPropertyNames())
+                props = cache.get(key) or cache.setdefault(key, _Props(key))
+                if props.visibility or props.purpose:
                     img = imageable(prim)
-                    if "visibility" in names and img.GetVisibilityAttr().Get(time) == invisible:
+                    if props.visibility and img.GetVisibilityAttr().Get(time) == invisible:
                         it.PruneChildren()
                         continue
                     pa = img.GetPurposeAttr()
-                    if "purpose" in names and pa.HasAuthoredValue():
+                    if props.purpose and pa.HasAuthoredValue():
                         purpose = str(pa.Get())
             elif not self.any_binding:
-                names = prim.GetAuthoredPropertyNames()
-            if not self.any_binding and names and "material:binding" in " ".join(names):
-                self.any_binding = True            # (a superset of the binding names: safe)
+                key = tuple(prim.GetAuthoredPropertyNames())
+                props = cache.get(key) or cache.setdefault(key, _Props(key))
+            if props.binding:
+                self.any_binding = True
             if purpose != base_purpose:
                 purposes[prim.GetPath()] = purpose
             if prim.IsInstance():
@@ -557,15 +596,15 @@ class _Reader:
                 it.PruneChildren()
                 continue
             if type_name == "Mesh":                # (a Mesh is never a light here, as below)
-                meshes.append((prim, purpose, names))
+                meshes.append((prim, purpose, props))
                 continue
             if type_name == "GeomSubset":
-                self.subset_parents.add(prim.GetPath().GetParentPath())
+                self.subset_parents.add(str(prim.GetPath().GetParentPath()))
             if prim.HasAPI(light_api) and not prim.IsA(mesh_t):
                 lights.append(prim)
                 continue
             if prim.IsA(mesh_t):
-                meshes.append((prim, purpose, names))
+                meshes.append((prim, purpose, props))
             elif type_name in special:
                 others.append(prim)
             elif prim.IsA(gprim) and purpose in RENDER_PURPOSES:
@@ -852,11 +891,9 @@ class _Reader:
         return mask
 
     # -- meshes
-    def lightmap_settings(self, prim, names=None):
-        """(receive, texel_density_scale, lightmap_uv, casts_shadows), validated. ``names`` (the
-        prim's authored property names) lets a prim with none of them skip every lookup."""
-        if names is not None and _LM_SET.isdisjoint(names):
-            return _LM_DEFAULT
+    def lightmap_settings(self, prim):
+        """(receive, texel_density_scale, lightmap_uv, casts_shadows), validated (a mesh whose
+        ``_Props.lm_default`` says none is authored skips this: ``_LM_DEFAULT``)."""
         receive = str(self.attr_or_fallback(prim, schema.LM_RECEIVE))
         if receive not in schema.RECEIVE_MODES:
             raise self.schema_error(prim, schema.LM_RECEIVE,
@@ -883,33 +920,33 @@ class _Reader:
         UsdGeom, UsdShade = self._UsdGeom, self._UsdShade
 
         t = self.mesh_time
-        prim, names = job.prim, job.names
+        prim, pr = job.prim, job.props
         get = prim.GetAttribute
-        pts = get("points").Get(t) if "points" in names else None
-        cnt = get("faceVertexCounts").Get(t) if "faceVertexCounts" in names else None
-        idx = get("faceVertexIndices").Get(t) if "faceVertexIndices" in names else None
+        pts = get("points").Get(t) if pr.points else None
+        cnt = get("faceVertexCounts").Get(t) if pr.counts else None
+        idx = get("faceVertexIndices").Get(t) if pr.indices else None
         job.pts = np.asarray(pts).reshape(-1, 3) if pts is not None else _EMPTY_PTS
         job.cnt = np.asarray(cnt).reshape(-1) if cnt is not None else _EMPTY_INT
         job.idx = np.asarray(idx).reshape(-1) if idx is not None else _EMPTY_INT
         job.gathered = True
         n_pts, n_faces, n_corners = len(job.pts), len(job.cnt), len(job.idx)
-        if "holeIndices" in names:
+        if pr.holes:
             holes = get("holeIndices").Get(t)
             if holes is not None and len(holes):
                 job.holes = np.asarray(holes, dtype=np.int64).reshape(-1)
-        if "orientation" in names:
+        if pr.orientation:
             job.left = get("orientation").Get(t) == self._left_handed
-        if "subdivisionScheme" in names:
+        if pr.subdiv:
             job.faceted = get("subdivisionScheme").Get(t) == self._scheme_none
         shown = job.shown
 
         # normals: primvars:normals wins over normals (sizes are checked here, gathered later)
         vals = interp = None
-        if "primvars:normals" in names:
+        if pr.pv_normals:
             npv = UsdGeom.Primvar(get("primvars:normals"))
             if npv and npv.HasValue():
                 vals, interp = npv.ComputeFlattened(t), npv.GetInterpolation()
-        if vals is None and interp is None and "normals" in names:
+        if vals is None and interp is None and pr.normals:
             vals, interp = get("normals").Get(t), UsdGeom.PointBased(prim).GetNormalsInterpolation()
         if vals is not None and len(vals):
             v = np.asarray(vals, dtype=np.float64).reshape(-1, 3)
@@ -920,16 +957,14 @@ class _Reader:
                                                 f"which does not match the mesh; computing normals"))
 
         # UV sets: every texCoord2f/2d/2h (float2/double2/half2) primvar, in property order
-        for name in job.name_list:
-            if not name.startswith("primvars:") or name.endswith(":indices"):
-                continue
+        for name, indexed in pr.uv:
             attr = get(name)
             if not attr:
                 continue
             v = attr.Get(t)
             if not isinstance(v, _UV_ARRAYS):
                 continue
-            if name + ":indices" in names:
+            if indexed:
                 v = UsdGeom.Primvar(attr).ComputeFlattened(t)
                 if v is None:
                     continue
@@ -948,10 +983,10 @@ class _Reader:
             bound = job.bound
             if bound is not None and bound.GetPrim().IsValid():
                 mat = self.material_for(bound.GetPrim())
-            if mat < 0 and "primvars:displayColor" in names:
+            if mat < 0 and pr.display_color:
                 mat = self.display_color_material(UsdGeom.Mesh(prim))
             job.mat = mat
-            if job.path in self.subset_parents:
+            if job.spath in self.subset_parents:
                 for subset in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets():
                     sidx = subset.GetIndicesAttr().Get(t)
                     if sidx is None:
@@ -962,7 +997,7 @@ class _Reader:
             self._sink = None
         job.mesh_light = prim.HasAPI(self._MeshLightAPI)
         if not job.mesh_light:          # a mesh light's own errors come first (see mesh_batch)
-            job.lm = self.lightmap_settings(prim, names)
+            job.lm = _LM_DEFAULT if pr.lm_default else self.lightmap_settings(prim)
 
     def validate_mesh(self, job: "_MeshJob"):
         """Raise the GeometryError of one mesh exactly as the checks are documented (first
@@ -1165,12 +1200,12 @@ class _Reader:
         # 5. mesh lights (their own batch) and lightmap settings
         for k, j in enumerate(jobs):
             if j.mesh_light:
-                self.mesh_light_prims.add(j.path)
+                self.mesh_light_prims.add(j.spath)
                 sl = slice(toff[k], toff[k + 1])
                 tri_mat[sl] = self.mesh_light_material(j.prim, j.binding, tri_mat[sl], P[tri[sl] + poff[k]],
                                                        j.placements)
             if j.lm is None:
-                j.lm = self.lightmap_settings(j.prim, j.names)
+                j.lm = _LM_DEFAULT if j.props.lm_default else self.lightmap_settings(j.prim)
 
         # 6. split into per-mesh views
         self._hash_batch(jobs, face_mat, A, simple, uv_hash)
@@ -1678,23 +1713,23 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
 
     # 2. meshes (non-instanced, then prototype meshes)
     jobs = []
-    plain = [(prim, names) for prim, purpose, names in meshes if purpose in RENDER_PURPOSES]
+    plain = [(prim, props) for prim, purpose, props in meshes if purpose in RENDER_PURPOSES]
     if plain:
         W = np.array([rd.xf.GetLocalToWorldTransform(prim) for prim, _ in plain], dtype=np.float64).reshape(-1, 4, 4)
-        for (prim, names), M in zip(plain, W):
-            jobs.append(_MeshJob(prim, prim, [(M, "")], None, names))
+        for (prim, props), M in zip(plain, W):
+            jobs.append(_MeshJob(prim, prim, [(M, "")], None, props))
     for pkey, (pmeshes, _) in proto_content.items():
         pl = placements_of(pkey)
         if not pl:
             continue
-        for prim, purpose, names in pmeshes:
+        for prim, purpose, props in pmeshes:
             if purpose not in RENDER_PURPOSES:
                 continue
             M_rel = _m4(rd.xf.GetLocalToWorldTransform(prim))
             proxy_path = _reroot(str(prim.GetPath()), pkey, pl[0][1])
             proxy = stage.GetPrimAtPath(proxy_path)
             binding = proxy if proxy and proxy.IsValid() else prim
-            jobs.append(_MeshJob(prim, binding, [(M_rel @ W, ip) for W, ip in pl], pkey, names))
+            jobs.append(_MeshJob(prim, binding, [(M_rel @ W, ip) for W, ip in pl], pkey, props))
     placements_of = None        # the recursive closure's cell: a cycle that would keep the stage open
 
     mesh_groups, mesh_worlds = rd.read_meshes(jobs, report)
