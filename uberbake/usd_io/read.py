@@ -348,75 +348,46 @@ class _World:
         self.Wp, self.tri, self.tri_mat, self.poff, self.toff, self.lo, self.hi = Wp, tri, tri_mat, poff, toff, lo, hi
 
 
-HASH_VERSION = "uberbake-scene-v3"
+# v4: the mesh streams are xxh3-128 (were sha256); the final hash over them stays sha256
+HASH_VERSION = "uberbake-scene-v4"
 _STREAMS = ("points", "counts", "indices", "holes", "normals", "uv", "material", "instances")
 
 
 class _MeshHash:
     """The mesh part of input_hash (docs/reader.md, "input_hash"): the *authored* mesh inputs,
-    one sha256 stream per kind of array (``_STREAMS``), each the concatenation over meshes in
+    one xxh3-128 stream per kind of array (``_STREAMS``), each the concatenation over meshes in
     mesh order (so it does not depend on how meshes are batched), plus ``meta``, one tuple of
     scalars per mesh (sizes, flags, names, settings) that makes the boundaries unambiguous.
 
-    Arrays are hashed on a worker thread (hashlib lets go of the GIL for large buffers) while
-    the reader goes on; on a one-core machine they are hashed at once. ``digests`` waits.
+    xxh3 hashes at memory speed (the benchmark stage's ~32 MB in about 1 ms), so the arrays are
+    hashed in the calling thread as they are fed; sha256 needed ~18 ms of a second thread for them.
     """
 
     def __init__(self):
-        self.h = {k: hashlib.sha256() for k in _STREAMS}
+        import xxhash
+
+        self.h = {k: xxhash.xxh3_128() for k in _STREAMS}
         self.meta: list = []
         self._pending: dict = {}
-        self._q = None
-        self._exc = None
-        if (os.cpu_count() or 1) > 1:
-            import queue
-            import threading
-
-            self._q = queue.SimpleQueue()
-            self._thread = threading.Thread(target=self._run, daemon=True)
-            self._thread.start()
-
-    def _run(self):
-        while True:
-            item = self._q.get()
-            if item is None:
-                return
-            if self._exc is None:
-                try:
-                    item[0].update(item[1])
-                except BaseException as exc:  # pragma: no cover - re-raised by digests
-                    self._exc = exc
 
     def feed(self, stream: str, a: np.ndarray, later: bool = False):
-        """Append array ``a``'s bytes (C order) to ``stream``; ``a`` must not change afterwards.
-        ``later``: keep it until ``flush`` (small arrays are joined into one buffer per stream, so
-        the worker thread takes the GIL a few times per batch, not once per mesh)."""
+        """Append array ``a``'s bytes (C order) to ``stream``. ``later``: keep it until
+        ``flush`` (the small per-mesh arrays are joined into one buffer per stream per batch: one
+        update call instead of one per mesh; the bytes are the same)."""
         if a.size == 0:
             return
         b = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
         if later:
             self._pending.setdefault(stream, []).append(b)
-        elif self._q is None:
-            self.h[stream].update(b)
         else:
-            self._q.put((self.h[stream], b))
+            self.h[stream].update(b)
 
     def flush(self):
         for stream, parts in self._pending.items():
             self.feed(stream, np.concatenate(parts) if len(parts) > 1 else parts[0])
         self._pending = {}
 
-    def close(self):
-        """Stop the worker (after what was fed); safe to call twice."""
-        if self._q is not None:
-            self._q.put(None)
-            self._thread.join()
-            self._q = None
-
     def digests(self) -> list[str]:
-        self.close()
-        if self._exc is not None:  # pragma: no cover
-            raise self._exc
         return [self.h[k].hexdigest() for k in _STREAMS]
 
 
@@ -1650,7 +1621,6 @@ def read_stage(stage_or_path, *, time_code: float | None = None, load_payloads: 
     finally:
         if gc_was_on:
             gc.enable()
-        rd.mesh_hash.close()            # the hash worker thread ends with the read, raised or not
 
 
 def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeScene:
@@ -1766,8 +1736,6 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
     for tname, paths in rd.unsupported.items():
         rd.warn(paths[0], f"{len(paths)} {tname} gprim(s) are not meshes and are not baked")
 
-    # the mesh part of input_hash is fed to sha256 on a second thread (hashlib lets go of the GIL
-    # for large buffers) while the flat arrays and the lights are built; same byte stream
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
     up = str(UsdGeom.GetStageUpAxis(stage))
 
