@@ -896,9 +896,17 @@ class _Reader:
         pts = get("points").Get(t) if pr.points else None
         cnt = get("faceVertexCounts").Get(t) if pr.counts else None
         idx = get("faceVertexIndices").Get(t) if pr.indices else None
-        job.pts = np.asarray(pts).reshape(-1, 3) if pts is not None else _EMPTY_PTS
-        job.cnt = np.asarray(cnt).reshape(-1) if cnt is not None else _EMPTY_INT
-        job.idx = np.asarray(idx).reshape(-1) if idx is not None else _EMPTY_INT
+        # numpy views of the VtArrays; the Vt types the schema gives already have these shapes
+        # (the reshape, ~0.3 us a call, is only for a value authored with another type)
+        if pts is not None:
+            a = np.asarray(pts)
+            job.pts = a if a.ndim == 2 and a.shape[1] == 3 else a.reshape(-1, 3)
+        if cnt is not None:
+            a = np.asarray(cnt)
+            job.cnt = a if a.ndim == 1 else a.reshape(-1)
+        if idx is not None:
+            a = np.asarray(idx)
+            job.idx = a if a.ndim == 1 else a.reshape(-1)
         job.gathered = True
         n_pts, n_faces, n_corners = len(job.pts), len(job.cnt), len(job.idx)
         if pr.holes:
@@ -940,7 +948,9 @@ class _Reader:
                 if v is None:
                     continue
             interp = attr.GetMetadata("interpolation") or UsdGeom.Tokens.constant
-            v = np.asarray(v).reshape(-1, 2)
+            v = np.asarray(v)
+            if v.ndim != 2 or v.shape[1] != 2:
+                v = v.reshape(-1, 2)
             if not _size_ok(len(v), str(interp), n_pts, n_corners, n_faces):
                 job.w_attr.append(sc.Diagnostic("warning", shown, f"primvar {name[9:]} ({interp}) has {len(v)} "
                                                 f"values, which does not match the mesh; ignored"))

@@ -197,7 +197,23 @@ def fan_triangulate(P, idx, counts, hole, poff, foff, coff, left, neg, face_mat,
                         s0 = buf[0, 0] + _pairwise(buf, 1, kept - 1, 0)
                         s1 = buf[0, 1] + _pairwise(buf, 1, kept - 1, 1)
                         s2 = buf[0, 2] + _pairwise(buf, 1, kept - 1, 2)
-                _face_finish(s0, s1, s2, md == 1 and p0, fn_raw, store, f, md, fac, fac3, three, T - kept, kept)
+                # _face_finish, spelled out: called here (inline="always"), numba wraps its array
+                # arguments in reference-count operations that it does not prune and that keep
+                # the faces from overlapping (~20% of this kernel on the reader benchmark)
+                if md == 1 and p0:
+                    s0 += 0.0
+                    s1 += 0.0
+                    s2 += 0.0
+                if store:
+                    fn_raw[f, 0], fn_raw[f, 1], fn_raw[f, 2] = s0, s1, s2
+                if md == 1:
+                    u0, u1, u2 = _unit32(s0, s1, s2)
+                    for q in range(T - kept, T):
+                        if three:
+                            for j in range(3):
+                                fac3[q, j, 0], fac3[q, j, 1], fac3[q, j, 2] = u0, u1, u2
+                        else:
+                            fac[q, 0], fac[q, 1], fac[q, 2] = u0, u1, u2
             c += n
         tcount[m] = T - t_start
         dropped[m] = nd
@@ -297,10 +313,20 @@ def _face_sum(buf, k, seq, plus0, fn_raw, store, f, md, fac, fac3, three, t):
 
 
 @kernel(inline="always")
+def _unit32(s0, s1, s2):
+    """(s0, s1, s2) / |(s0, s1, s2)| as float32, (0, 0, 1) where the length is <= 1e-30
+    (``read._unit_rows``)."""
+    nn = np.sqrt((s0 * s0 + s2 * s2) + s1 * s1)
+    if nn > 1e-30:
+        return np.float32(s0 / nn), np.float32(s1 / nn), np.float32(s2 / nn)
+    return np.float32(0.0), np.float32(0.0), np.float32(1.0)
+
+
+@kernel(inline="always")
 def _face_finish(s0, s1, s2, plus0, fn_raw, store, f, md, fac, fac3, three, t, k):
     """A face's summed cross product (s0, s1, s2): optionally + 0.0 (numpy's sum of one row plus
     zeros), stored at fn_raw[f], and for a faceted mesh (md == 1) its unit vector written to the
-    face's triangles t..t + k."""
+    face's triangles t..t + k. (``fan_triangulate`` spells this out in its face loop.)"""
     if plus0:
         s0 += 0.0
         s1 += 0.0
@@ -308,11 +334,7 @@ def _face_finish(s0, s1, s2, plus0, fn_raw, store, f, md, fac, fac3, three, t, k
     if store:
         fn_raw[f, 0], fn_raw[f, 1], fn_raw[f, 2] = s0, s1, s2
     if md == 1:
-        nn = np.sqrt((s0 * s0 + s2 * s2) + s1 * s1)
-        if nn > 1e-30:
-            u0, u1, u2 = np.float32(s0 / nn), np.float32(s1 / nn), np.float32(s2 / nn)
-        else:
-            u0, u1, u2 = np.float32(0.0), np.float32(0.0), np.float32(1.0)
+        u0, u1, u2 = _unit32(s0, s1, s2)
         for q in range(t, t + k):
             if three:
                 for j in range(3):
