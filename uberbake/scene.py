@@ -150,14 +150,18 @@ class MeshData:
     @classmethod
     def from_fields(cls, values: dict) -> "MeshData":
         """``MeshData(**values)`` without the frozen dataclass's per-field ``object.__setattr__``
-        (the reader makes one per mesh: 0.5 instead of 4.5 us). Fields not given take their
-        defaults; an unknown or missing required field raises TypeError as the constructor does."""
+        (the reader makes one per mesh, with every field: 0.35 instead of 4.5 us). Fields not
+        given take their defaults; an unknown or missing required field raises TypeError as the
+        constructor does."""
+        obj = object.__new__(cls)
+        if values.keys() == _MESH_FIELDS:         # every field given (the reader's records)
+            obj.__dict__.update(values)
+            return obj
         d = _MESH_DEFAULTS.copy()
         d.update(values)
         if d.keys() != _MESH_FIELDS:
             raise TypeError(f"MeshData: unknown fields {sorted(d.keys() - _MESH_FIELDS)}, "
                             f"missing {sorted(_MESH_FIELDS - d.keys())}")
-        obj = object.__new__(cls)
         obj.__dict__.update(d)
         return obj
 

@@ -1203,17 +1203,18 @@ class _Reader:
                 uv_sets[name] = vals[soff[i]:soff[i + 1]]
             receive, dens, lm_uv, casts = j.lm
             nd = dropped_l[k]
-            base = dict(points=P[poff_l[k]:poff_l[k + 1]], triangles=tri[t0:t1],
+            # every MeshData field; _read sets path and asset_path of a prototype mesh, and
+            # _handedness_groups the placements of a mesh with several
+            base = dict(path=j.spath, points=P[poff_l[k]:poff_l[k + 1]], triangles=tri[t0:t1],
                         face_of_triangle=face_l[t0:t1], normals=normals[t0:t1], uv_sets=uv_sets,
-                        material=tri_mat[t0:t1], receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv,
+                        material=tri_mat[t0:t1], instances=A[k:k + 1], instance_paths=(j.placements[0][1],),
+                        prototype=j.pkey, receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv,
                         casts_shadows=casts, dropped_faces=nd, corner_fv=corner_fv[t0:t1],
-                        n_face_vertices=n_c_l[k])
+                        n_face_vertices=n_c_l[k], asset_path=None)
             if nd:
                 j.w_geo.append(sc.Diagnostic("warning", j.shown, f"{nd} degenerate (zero-area or "
                                                                  f"<3-vertex) face(s) dropped"))
             if simple_l[k]:
-                base["instances"] = A[k:k + 1]
-                base["instance_paths"] = (j.placements[0][1],)
                 groups.append([base])
             else:
                 groups.append(_handedness_groups(base, j.placements))
@@ -1250,8 +1251,9 @@ class _Reader:
             [np.stack([m for m, _ in j.placements]) for j in jobs]))
         hsh.flush()
 
-    def read_meshes(self, jobs, report):
-        """Read every mesh job in order; returns (groups per job, list of _World per job or None).
+    def read_meshes(self, jobs):
+        """Read every mesh job in order; returns (groups per job, (_World or None, the job's
+        index in its batch) per job).
 
         Meshes go through ``mesh_batch`` in batches of up to ``BATCH_FACE_VERTICES`` face
         vertices; a mesh light is read alone (its emission material follows its own materials).
@@ -1275,13 +1277,15 @@ class _Reader:
             nonlocal pending, pending_fv
             if pending:
                 g, w = self.mesh_batch([jobs[i] for i in pending])
-                for i, gi in zip(pending, g):
+                for k, (i, gi) in enumerate(zip(pending, g)):
                     groups[i] = gi
-                    worlds[i] = w
+                    worlds[i] = (w, k)
             pending, pending_fv = [], 0
 
+        report = self.progress
         for i, job in enumerate(jobs):
-            report("meshes", i, len(jobs))
+            if report is not None:
+                report("meshes", i, len(jobs))
             job.bound = bound[i]
             try:
                 self.gather_mesh(job)
@@ -1298,7 +1302,8 @@ class _Reader:
             if pending_fv >= BATCH_FACE_VERTICES:
                 flush()
         flush()
-        report("meshes", len(jobs), len(jobs))
+        if report is not None:
+            report("meshes", len(jobs), len(jobs))
         return groups, worlds
 
     def mesh_light_material(self, prim, binding_prim, tri_mat, obj_tris, placements):
@@ -1712,34 +1717,31 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
             jobs.append(_MeshJob(prim, binding, [(M_rel @ W, ip) for W, ip in pl], pkey, props))
     placements_of = None        # the recursive closure's cell: a cycle that would keep the stage open
 
-    mesh_groups, mesh_worlds = rd.read_meshes(jobs, report)
+    mesh_groups, mesh_worlds = rd.read_meshes(jobs)
     mesh_records = []
     mesh_paths = []                          # per record: every instance-proxy path of the mesh
     mesh_light_paths = []
     flat_src = []                            # per record: (_World, mesh index in its batch) or None
-    batch_pos = {}
-    for job, groups, world in zip(jobs, mesh_groups, mesh_worlds):
-        rd.diagnostics.extend(job.w_geo)
-        rd.diagnostics.extend(job.w_attr)
-        rd.diagnostics.extend(job.w_mat)
-        k = batch_pos[id(world)] = batch_pos.get(id(world), -1) + 1
+    for job, groups, world_k in zip(jobs, mesh_groups, mesh_worlds):
+        if job.w_geo or job.w_attr or job.w_mat:
+            rd.diagnostics.extend(job.w_geo)
+            rd.diagnostics.extend(job.w_attr)
+            rd.diagnostics.extend(job.w_mat)
         pkey, spath = job.pkey, job.spath
-        for g in groups:
-            if g["triangles"].shape[0] == 0:
+        src = world_k if len(job.placements) == 1 else None
+        for g in groups:                     # (mesh_batch filled every field but these)
+            if len(g["triangles"]) == 0:
                 rd.warn(job.shown, "mesh has no triangles after reading; skipped")
                 continue
             if pkey is None:
-                path, ipaths, proxies = spath, ("",) * len(g["instances"]), (spath,)
+                proxies = (spath,)
             else:
                 ipaths = g["instance_paths"]
                 proxies = tuple(_reroot(spath, pkey, ip) for ip in ipaths)
-                path = proxies[0]
-            g["instance_paths"] = ipaths
-            if pkey is not None:
+                g["path"] = proxies[0]
                 g["asset_path"] = _asset_path(stage, ipaths[0], spath, pkey)
-            g["path"], g["prototype"] = path, pkey
             mesh_records.append(sc.MeshData.from_fields(g))
-            flat_src.append((world, k) if len(job.placements) == 1 else None)
+            flat_src.append(src)
             mesh_paths.append(proxies)
             if spath in rd.mesh_light_prims:
                 mesh_light_paths.append(proxies)
