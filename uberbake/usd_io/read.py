@@ -350,7 +350,7 @@ class _World:
 
 # v4: the mesh streams are xxh3-128 (were sha256); the final hash over them stays sha256
 HASH_VERSION = "uberbake-scene-v4"
-_STREAMS = ("points", "counts", "indices", "holes", "normals", "uv", "material", "instances")
+_STREAMS = ("points", "counts", "indices", "holes", "normals", "uv", "sizes", "material", "instances")
 
 
 class _MeshHash:
@@ -1189,7 +1189,7 @@ class _Reader:
                 j.lm = _LM_DEFAULT if j.props.lm_default else self.lightmap_settings(j.prim)
 
         # 6. split into per-mesh views
-        self._hash_batch(jobs, face_mat, A, simple, uv_hash)
+        self._hash_batch(jobs, n_p, n_f, n_c, left, face_mat, A, simple, uv_hash)
         toff_l = toff.tolist()
         poff_l = poff.tolist()
         dropped_l, n_c_l, simple_l = dropped.tolist(), n_c.tolist(), simple.tolist()
@@ -1224,14 +1224,18 @@ class _Reader:
             j.nrm, j.uvs, j.holes = None, [], None
         return groups, world
 
-    def _hash_batch(self, jobs, face_mat, A, simple, uv_hash=None):
+    def _hash_batch(self, jobs, n_p, n_f, n_c, left, face_mat, A, simple, uv_hash=None):
         """Feed the rest of a batch's authored inputs to ``mesh_hash`` (points, counts and
-        indices are fed as soon as they are checked) and append one meta tuple per mesh.
+        indices are fed as soon as they are checked): per mesh a row of ``sizes`` (point, face,
+        face-vertex and hole counts, leftHanded, subdivisionScheme none, MeshLightAPI, placements)
+        and a meta tuple of what is not a number (path, prototype, normals' interpolation and size,
+        per UV set its name, interpolation, dtype and size, lightmap settings, instance paths).
         ``uv_hash``: the concatenation of every mesh's UV arrays in mesh order when the batch has
         one UV set name and float32 values (the same bytes as feeding them one by one)."""
         hsh = self.mesh_hash
         if uv_hash is not None:
             hsh.feed("uv", uv_hash, later=True)
+        meta = hsh.meta
         for j in jobs:
             if j.holes is not None:
                 hsh.feed("holes", j.holes, later=True)
@@ -1241,11 +1245,12 @@ class _Reader:
                 for _name, v, _interp in j.uvs:
                     hsh.feed("uv", v, later=True)
             pl = j.placements
-            hsh.meta.append((j.spath, j.pkey, len(j.pts), len(j.cnt), len(j.idx),
-                             0 if j.holes is None else len(j.holes), j.left, j.faceted,
-                             None if j.nrm is None else (j.nrm[1], len(j.nrm[0])),
-                             [(name, interp, v.dtype.str, v.shape) for name, v, interp in j.uvs],
-                             j.mesh_light, j.lm, len(pl), pl[0][1] if len(pl) == 1 else [ip for _, ip in pl]))
+            meta.append((j.spath, j.pkey, None if j.nrm is None else (j.nrm[1], len(j.nrm[0])),
+                         [(name, interp, v.dtype.char, len(v)) for name, v, interp in j.uvs] if j.uvs else None,
+                         j.lm, pl[0][1] if len(pl) == 1 else [ip for _, ip in pl]))
+        hsh.feed("sizes", np.stack([n_p, n_f, n_c, [0 if j.holes is None else len(j.holes) for j in jobs], left,
+                                    [j.faceted for j in jobs], [j.mesh_light for j in jobs],
+                                    [len(j.placements) for j in jobs]], axis=1).astype(np.int64))
         hsh.feed("material", face_mat)
         hsh.feed("instances", A if simple.all() else np.concatenate(
             [np.stack([m for m, _ in j.placements]) for j in jobs]))
