@@ -1072,7 +1072,7 @@ class _Reader:
                 face_mat[foff[k] + s[(s >= 0) & (s < n_f[k])]] = m
         left = np.array([j.left for j in jobs], dtype=bool)
         simple = np.array([len(j.placements) == 1 for j in jobs], dtype=bool)
-        A = np.stack([j.placements[0][0] for j in jobs])               # (M, 4, 4) first placement
+        A = np.array([j.placements[0][0] for j in jobs])               # (M, 4, 4) first placement
         ident = (A[:, :3, :3] == np.eye(3)).all(axis=(1, 2))
         trans_only = bool(ident.all())                                 # world = p + t for every mesh
         neg1 = np.zeros(M, dtype=bool)                                 # swap corners 1 and 2 at once
@@ -1539,7 +1539,7 @@ def _flat_arrays(mesh_records, flat_src, counts) -> dict:
     tri_vertices = np.empty((T, 3, 3), dtype=np.float64)
     tri_mesh = np.empty(T, dtype=np.int32)
     tri_local = np.empty(T, dtype=np.int32)
-    tri_instance = np.empty(T, dtype=np.int32)
+    tri_instance = np.zeros(T, dtype=np.int32)      # (calloc: pages nobody writes stay unmapped)
     tri_material = np.empty(T, dtype=np.int32)
     rec_off = _offsets(np.asarray(counts, dtype=np.int64))
     threads = _threads.work_threads()
@@ -1547,7 +1547,7 @@ def _flat_arrays(mesh_records, flat_src, counts) -> dict:
         ks = np.array(ks, dtype=np.int64)
         rec = np.arange(rr.start, rr.stop, dtype=np.int32)
         _run_pieces(lambda lo, hi: rk.flat_gather(w.Wp, w.tri, w.poff, w.toff, w.tri_mat, ks[lo:hi], rec[lo:hi],
-                                                  tri_vertices, tri_mesh, tri_local, tri_instance, tri_material,
+                                                  tri_vertices, tri_mesh, tri_local, tri_material,
                                                   int(rec_off[rr.start + lo])),
                     _pieces(w.toff[ks + 1] - w.toff[ks], threads), threads)
     for i, src in enumerate(flat_src):

@@ -523,11 +523,12 @@ def _mesh_world(m, P, p0, p1, A, trans_only, tri, t0, t1, used, Wp, lo, hi):
 
 
 @kernel
-def flat_gather(Wp, tri, poff, toff, tri_mat, ks, rec, tv, tmesh, tlocal, tinst, tmat, o):
+def flat_gather(Wp, tri, poff, toff, tri_mat, ks, rec, tv, tmesh, tlocal, tmat, o):
     """Flat ray-tracing rows of consecutive single-placement records: batch mesh ks[i] is
     record rec[i]; its triangles' world corners (Wp[poff + tri]) go to tv (T, 3, 3) float64
-    from row o on, with tmesh = rec[i], tlocal = triangle index in the mesh, tinst = 0 and
-    tmat = tri_mat (all int32). Returns the next free row."""
+    from row o on, with tmesh = rec[i], tlocal = triangle index in the mesh and tmat = tri_mat
+    (all int32; their tri_instance rows are 0, which the caller's zeroed array already holds).
+    Returns the next free row."""
     for i in range(len(ks)):
         k = ks[i]
         pb = poff[k]
@@ -539,7 +540,6 @@ def flat_gather(Wp, tri, poff, toff, tri_mat, ks, rec, tv, tmesh, tlocal, tinst,
                 tv[o, j, 0], tv[o, j, 1], tv[o, j, 2] = Wp[p, 0], Wp[p, 1], Wp[p, 2]
             tmesh[o] = r
             tlocal[o] = t - tb
-            tinst[o] = 0
             tmat[o] = tri_mat[t]
             o += 1
     return o
