@@ -144,8 +144,7 @@ def reader(path: str, read_stage=None, flat: bool = False) -> tuple[float, int]:
 
 
 def one_thread(fn, *args, **kw):
-    """``fn`` with ``UBERBAKE_THREADS=1``: the reader's kernels run as one piece (the hash
-    worker thread still runs)."""
+    """``fn`` with ``UBERBAKE_THREADS=1``: the reader's kernels run as one piece."""
     old = os.environ.get("UBERBAKE_THREADS")
     os.environ["UBERBAKE_THREADS"] = "1"
     try:
