@@ -218,6 +218,41 @@ def test_instances_read_once(new_stage):
     np.testing.assert_allclose(scene.tri_vertices[sel & (scene.tri_instance == 2)][0, 0], [6, 0, 0])
 
 
+def test_instanceable_mesh_prims_are_read(new_stage, tmp_path):
+    """An instanceable Mesh (a referenced mesh asset marked instanceable): USD shares only its
+    descendants through the prototype, so each instance's own geometry is read as its own mesh;
+    an instanceable mesh inside an instanced prop is read once per placement of the prop."""
+    a = Usd.Stage.CreateNew(str(tmp_path / "quad.usda"))
+    a.SetDefaultPrim(unit_quad(a, "/Quad").GetPrim())
+    a.Save()
+    s = new_stage()
+    for i in range(3):
+        q = s.DefinePrim(f"/World/Q{i}")
+        q.GetReferences().AddReference(str(tmp_path / "quad.usda"))
+        q.SetInstanceable(True)
+        UsdGeom.Xformable(q).AddTranslateOp().Set(Gf.Vec3d(2 * i, 0, 0))
+    prop = UsdGeom.Xform.Define(s, "/Protos/Prop")
+    s.GetPrimAtPath("/Protos").SetSpecifier(Sdf.SpecifierClass)
+    inner = s.DefinePrim("/Protos/Prop/Tile")
+    inner.GetReferences().AddReference(str(tmp_path / "quad.usda"))
+    inner.SetInstanceable(True)
+    del prop
+    for k in range(2):
+        x = UsdGeom.Xform.Define(s, f"/World/Prop{k}")
+        x.GetPrim().GetReferences().AddInternalReference("/Protos/Prop")
+        x.GetPrim().SetInstanceable(True)
+        x.AddTranslateOp().Set(Gf.Vec3d(0, 10 * (k + 1), 0))
+    scene = read_stage(s)
+    plain = sorted(m.path for m in scene.meshes if m.prototype is None)
+    assert plain == ["/World/Q0", "/World/Q1", "/World/Q2"]
+    (tile,) = [m for m in scene.meshes if m.prototype is not None]
+    assert tile.instance_paths == ("/World/Prop0", "/World/Prop1")
+    np.testing.assert_allclose(sorted(tile.instances[:, 3, 1]), [10, 20])
+    assert scene.n_triangles == 2 * (3 + 2)
+    q1 = [i for i, m in enumerate(scene.meshes) if m.path == "/World/Q1"][0]
+    np.testing.assert_allclose(scene.tri_vertices[scene.tri_mesh == q1].reshape(-1, 3).min(0), [2, 0, 0])
+
+
 def test_targets_inside_instances_select_those_instances(new_stage):
     """A local volume targeting one instance of an instanced prop gets that instance's bounds;
     a door leaf inside one instance warns (a leaf is a whole prototype mesh)."""

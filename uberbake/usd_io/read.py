@@ -565,6 +565,8 @@ class _Reader:
             if prim.IsInstance():
                 instances.append((prim, purpose))
                 it.PruneChildren()
+                if type_name == "Mesh":        # an instanceable Mesh: its prototype holds only its
+                    meshes.append((prim, purpose, props))   # descendants, its own geometry is its own
                 continue
             if type_name == "Mesh":                # (a Mesh is never a light here, as below)
                 meshes.append((prim, purpose, props))
