@@ -161,7 +161,7 @@ def test_meshes_sharing_property_names_share_what_the_names_say(new_stage):
     assert [m.texel_density_scale for m in scene.meshes] == [1.0, 1.0, 1.0, 1.0, 3.0]
     p = _Props(("points", "primvars:displayColor", "primvars:st", "primvars:st:indices", "primvars:uv2",
                 "material:binding:preview", schema.LM_RECEIVE))
-    assert p.uv == (("primvars:st", True), ("primvars:uv2", False))
+    assert p.uv == (("primvars:st", "st", True), ("primvars:uv2", "uv2", False))
     assert p.points and p.display_color and p.binding and not p.lm_default and not p.counts
     assert _Props(("points", "primvars:st")).lm_default and not _Props(("points",)).binding
 

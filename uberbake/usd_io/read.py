@@ -277,7 +277,8 @@ class _Props:
     tests flags instead of names.
 
     uv : the ``primvars:*`` names that may be UV sets, in property order (``_NOT_UV`` and the
-    ``:indices`` names left out), each with whether its ``:indices`` is authored.
+    ``:indices`` names left out), each as (name, name without ``primvars:``, whether its
+    ``:indices`` is authored).
     lm_default : none of the lightmap settings is authored (``_LM_DEFAULT`` applies).
     binding : some name starts with ``material:binding`` (the walk's ``any_binding``).
     """
@@ -295,7 +296,7 @@ class _Props:
                                                      "subdivisionScheme" in have)
         self.pv_normals, self.normals = "primvars:normals" in have, "normals" in have
         self.display_color = "primvars:displayColor" in have
-        self.uv = tuple((n, n + ":indices" in have) for n in names
+        self.uv = tuple((n, n[9:], n + ":indices" in have) for n in names
                         if n.startswith("primvars:") and not n.endswith(":indices") and n not in _NOT_UV)
         self.lm_default = _LM_SET.isdisjoint(have)
 
@@ -890,7 +891,7 @@ class _Reader:
         """USD reads of one mesh: geometry, normals and UV primvars (sizes checked), material
         binding, GeomSubset bindings. Fills ``job``; raises nothing for bad geometry (that is
         ``mesh_batch``'s job, so that errors come in mesh order)."""
-        UsdGeom, UsdShade = self._UsdGeom, self._UsdShade
+        UsdGeom = self._UsdGeom
 
         t = self.mesh_time
         prim, pr = job.prim, job.props
@@ -938,7 +939,7 @@ class _Reader:
                                                 f"which does not match the mesh; computing normals"))
 
         # UV sets: every texCoord2f/2d/2h (float2/double2/half2) primvar, in property order
-        for name, indexed in pr.uv:
+        for name, short, indexed in pr.uv:
             attr = get(name)
             if not attr:
                 continue
@@ -954,19 +955,32 @@ class _Reader:
             if v.ndim != 2 or v.shape[1] != 2:
                 v = v.reshape(-1, 2)
             if not _size_ok(len(v), str(interp), n_pts, n_corners, n_faces):
-                job.w_attr.append(sc.Diagnostic("warning", shown, f"primvar {name[9:]} ({interp}) has {len(v)} "
+                job.w_attr.append(sc.Diagnostic("warning", shown, f"primvar {short} ({interp}) has {len(v)} "
                                                 f"values, which does not match the mesh; ignored"))
                 continue
-            job.uvs.append((name[9:], v, str(interp)))
+            job.uvs.append((short, v, str(interp)))
 
-        # materials: mesh binding, displayColor fallback, GeomSubset bindings per face
+        # materials: mesh binding, displayColor fallback, GeomSubset bindings per face (job.mat
+        # stays -1 when there is none of them)
+        bound = job.bound
+        if bound is not None or pr.display_color or job.spath in self.subset_parents:
+            self._gather_materials(job, bound)
+        # HasAPI(UsdLux.MeshLightAPI) by the applied schema's name (0.65 against 0.94 us)
+        job.mesh_light = "MeshLightAPI" in prim.GetAppliedSchemas()
+        if not job.mesh_light:          # a mesh light's own errors come first (see mesh_batch)
+            job.lm = _LM_DEFAULT if pr.lm_default else self.lightmap_settings(prim)
+
+    def _gather_materials(self, job: "_MeshJob", bound):
+        """``gather_mesh``'s material part: the bound material, else displayColor, then the
+        GeomSubset bindings per face; warnings go to ``job.w_mat``."""
+        UsdGeom, UsdShade = self._UsdGeom, self._UsdShade
+        prim, t = job.prim, self.mesh_time
         self._sink = job.w_mat
         try:
             mat = -1
-            bound = job.bound
             if bound is not None and bound.GetPrim().IsValid():
                 mat = self.material_for(bound.GetPrim())
-            if mat < 0 and pr.display_color:
+            if mat < 0 and job.props.display_color:
                 mat = self.display_color_material(UsdGeom.Mesh(prim))
             job.mat = mat
             if job.spath in self.subset_parents:
@@ -978,10 +992,6 @@ class _Reader:
                                         self.bound_material(subset.GetPrim())))
         finally:
             self._sink = None
-        # HasAPI(UsdLux.MeshLightAPI) by the applied schema's name (0.65 against 0.94 us)
-        job.mesh_light = "MeshLightAPI" in prim.GetAppliedSchemas()
-        if not job.mesh_light:          # a mesh light's own errors come first (see mesh_batch)
-            job.lm = _LM_DEFAULT if pr.lm_default else self.lightmap_settings(prim)
 
     def validate_mesh(self, job: "_MeshJob"):
         """Raise the GeometryError of one mesh exactly as the checks are documented (first
