@@ -253,6 +253,91 @@ def test_instanceable_mesh_prims_are_read(new_stage, tmp_path):
     np.testing.assert_allclose(scene.tri_vertices[scene.tri_mesh == q1].reshape(-1, 3).min(0), [2, 0, 0])
 
 
+def _point_instancer_stage(s, tmp_path):
+    """/World/Scatter: a PointInstancer with two prototypes beneath it (a quad Mesh moved up by 5,
+    and an Xform holding a triangle) and a third, an instanceable reference to a quad asset; 6
+    instances, one of them invisible."""
+    a = Usd.Stage.CreateNew(str(tmp_path / "tile.usda"))
+    root = UsdGeom.Xform.Define(a, "/Tile")
+    unit_quad(a, "/Tile/Geo")
+    a.SetDefaultPrim(root.GetPrim())
+    a.Save()
+    pi = UsdGeom.PointInstancer.Define(s, "/World/Scatter")
+    pi.AddTranslateOp().Set(Gf.Vec3d(100, 0, 0))
+    q = unit_quad(s, "/World/Scatter/Protos/Quad")
+    q.AddTranslateOp().Set(Gf.Vec3d(0, 0, 5))
+    UsdGeom.Xform.Define(s, "/World/Scatter/Protos/Tri")
+    add_mesh(s, "/World/Scatter/Protos/Tri/Geo", [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [3], [0, 1, 2])
+    tile = s.DefinePrim("/World/Scatter/Protos/Tile")
+    tile.GetReferences().AddReference(str(tmp_path / "tile.usda"))
+    tile.SetInstanceable(True)
+    rel = pi.CreatePrototypesRel()
+    for t in ("/World/Scatter/Protos/Quad", "/World/Scatter/Protos/Tri", "/World/Scatter/Protos/Tile"):
+        rel.AddTarget(t)
+    pi.CreateProtoIndicesAttr([0, 1, 0, 2, 1, 2])
+    pi.CreatePositionsAttr([(0, 0, 0), (10, 0, 0), (20, 0, 0), (30, 0, 0), (40, 0, 0), (50, 0, 0)])
+    pi.CreateScalesAttr([(1, 1, 1), (2, 2, 2), (1, 1, 1), (1, 1, 1), (1, 1, 1), (3, 3, 3)])
+    pi.CreateInvisibleIdsAttr([4])
+    return pi
+
+
+def test_point_instancer_prototypes_are_read_once_per_instance(new_stage, tmp_path):
+    s = new_stage()
+    _point_instancer_stage(s, tmp_path)
+    unit_quad(s, "/World/Floor", z=-1.0)
+    scene = read_stage(s)
+    by_path = {m.path: m for m in scene.meshes}
+    # nothing beneath the instancer is read as a mesh of its own; the instance proxy of the tile
+    assert sorted(by_path) == ["/World/Floor", "/World/Scatter/Protos/Quad", "/World/Scatter/Protos/Tile/Geo",
+                               "/World/Scatter/Protos/Tri/Geo"]
+    quad, tri, tile = (by_path[p] for p in ("/World/Scatter/Protos/Quad", "/World/Scatter/Protos/Tri/Geo",
+                                             "/World/Scatter/Protos/Tile/Geo"))
+    assert quad.prototype == "/World/Scatter/Protos/Quad" and tile.prototype == "/World/Scatter/Protos/Tile"
+    assert quad.instance_paths == ("/World/Scatter",) * 2 and tri.instance_paths == ("/World/Scatter",)
+    np.testing.assert_allclose(quad.instances[:, 3, :3], [[100, 0, 5], [120, 0, 5]])   # root's own xform kept
+    np.testing.assert_allclose(tri.instances[0, 3, :3], [110, 0, 0])                   # id 4 is invisible
+    np.testing.assert_allclose(np.diag(tri.instances[0])[:3], [2, 2, 2])
+    np.testing.assert_allclose(tile.instances[:, 3, :3], [[130, 0, 0], [150, 0, 0]])
+    assert scene.n_triangles == 2 + 2 * 2 + 1 + 2 * 2
+    corners = scene.tri_vertices[scene.tri_mesh == list(by_path).index("/World/Scatter/Protos/Tile/Geo")]
+    np.testing.assert_allclose(corners.reshape(-1, 3).max(0), [153, 3, 0])           # scaled by 3
+    # point instances are lit by the global grid (no prim per instance for a lightmap placement)
+    assert {quad.receive, tri.receive, tile.receive} == {"globalGrid"}
+    assert by_path["/World/Floor"].receive == "lightmap"
+    assert sum("point-instanced mesh:" in d.message for d in scene.diagnostics) == 3
+    assert any("3 point-instanced mesh(es) are lit by the global light grid, but the stage has no global probe"
+               in d.message for d in scene.diagnostics)
+    from uberbake.usd_io.authoring import define_probe_volume
+    define_probe_volume(s, "/World/GLG", "global", min_spacing=1.0, max_spacing=8.0)
+    assert not any("no global probe" in d.message for d in read_stage(s).diagnostics)
+
+
+def test_point_instancer_bad_data_warns(new_stage, tmp_path, capfd):
+    s = new_stage()
+    pi = _point_instancer_stage(s, tmp_path)
+    pi.GetPrototypesRel().AddTarget("/World/Missing")
+    pi.CreateProtoIndicesAttr([0, 1, 0, 3, 3, 2])
+    scene = read_stage(s)
+    assert any(d.prim == "/World/Scatter" and "/World/Missing does not exist; its 1 instance(s)" in d.message
+               for d in scene.diagnostics)
+    assert len([m for m in scene.meshes if m.path.startswith("/World/Scatter")]) == 3
+    pi.CreateProtoIndicesAttr([0, 1, 0, 7, 3, 2])
+    scene = read_stage(s)
+    assert any("protoIndices has 1 value(s) outside [0, 4)" in d.message and "instance 3" in d.message
+               for d in scene.diagnostics)
+    pi.CreateProtoIndicesAttr([0, 1])
+    pi.CreatePositionsAttr([(0, 0, 0), (1, 0, 0), (2, 0, 0)])
+    scene = read_stage(s)
+    assert any("2 protoIndices but 3 positions, 6 scales; not expanded" in d.message for d in scene.diagnostics)
+    assert not any(m.path.startswith("/World/Scatter") for m in scene.meshes)
+    pi.CreatePositionsAttr([(0, 0, 0), (np.inf, 0, 0)])
+    pi.GetScalesAttr().Block()
+    scene = read_stage(s)
+    assert any("1 instance(s) with non-finite transforms left out" in d.message for d in scene.diagnostics)
+    assert np.isfinite(scene.tri_vertices).all() and scene.n_triangles == 2
+    assert "Warning" not in capfd.readouterr().err              # USD itself was not asked to fail
+
+
 def test_targets_inside_instances_select_those_instances(new_stage):
     """A local volume targeting one instance of an instanced prop gets that instance's bounds;
     a door leaf inside one instance warns (a leaf is a whole prototype mesh)."""

@@ -309,12 +309,15 @@ class _MeshJob:
     [(world_from_object (4,4), instance path)], its ``_Props``, and what
     ``_Reader.gather_mesh`` read."""
 
-    __slots__ = ("prim", "binding", "placements", "pkey", "props", "spath", "shown", "bound",
+    __slots__ = ("prim", "binding", "placements", "pkey", "props", "prototype", "spath", "shown", "bound",
                  "gathered", "pts", "cnt", "idx", "holes", "left", "faceted", "nrm", "uvs", "mat", "subsets",
                  "mesh_light", "lm", "w_geo", "w_attr", "w_mat")
 
-    def __init__(self, prim, binding, placements, pkey, props):
+    def __init__(self, prim, binding, placements, pkey, props, prototype=None):
         self.prim, self.binding, self.placements, self.pkey, self.props = prim, binding, placements, pkey, props
+        # MeshData.prototype: the instance prototype's path (pkey), or a point-instancer
+        # prototype's root (pkey None: the mesh is a prim of the stage, not rerooted)
+        self.prototype = pkey if prototype is None else prototype
         self.spath = str(prim.GetPath())
         self.shown = self.spath if binding is prim else str(binding.GetPath())
         self.bound = None
@@ -497,6 +500,7 @@ class _Reader:
         # material and ComputeBoundMaterials is skipped
         self.any_binding = False
         self.props_cache: dict[tuple, _Props] = {}   # authored property names -> _Props (walk)
+        self.instancers: list = []                # (PointInstancer prim, purpose, on the stage itself)
         self.mesh_hash = _MeshHash()
         self._sink: list | None = None            # where warn() goes while a mesh is being read
 
@@ -537,7 +541,8 @@ class _Reader:
         imageable, mesh_t, light_api, gprim = UsdGeom.Imageable, UsdGeom.Mesh, UsdLux.LightAPI, UsdGeom.Gprim
         special = (schema.LIGHT_SET, schema.DOOR, schema.PROBE_VOLUME, schema.BAKE_SETTINGS)
         time = self.time
-        if root.IsPseudoRoot():
+        top = root.IsPseudoRoot()
+        if top:
             next(it, None)                 # the range starts at its root (one call, not one a prim)
         for prim in it:
             # purposes holds only the prims whose computed purpose is not base_purpose (so the
@@ -563,6 +568,10 @@ class _Reader:
                 self.any_binding = True
             if purpose != base_purpose:
                 purposes[prim.GetPath()] = purpose
+            if type_name == "PointInstancer":     # nothing beneath it is drawn but through it
+                self.instancers.append((prim, purpose, top))
+                it.PruneChildren()
+                continue
             if prim.IsInstance():
                 instances.append((prim, purpose))
                 it.PruneChildren()
@@ -1200,6 +1209,10 @@ class _Reader:
                                                        j.placements)
             if j.lm is None:
                 j.lm = _LM_DEFAULT if j.props.lm_default else self.lightmap_settings(j.prim)
+            if j.pkey is None and j.prototype is not None and j.lm[0] == schema.RECEIVE_LIGHTMAP:
+                j.lm = (schema.RECEIVE_GLOBAL_GRID,) + tuple(j.lm[1:])
+                j.w_geo.append(sc.Diagnostic("warning", j.shown, "point-instanced mesh: lit by the global light grid "
+                                             "(a point instance has no prim to carry a lightmap placement)"))
 
         # 6. split into per-mesh views
         self._hash_batch(jobs, n_p, n_f, n_c, left, face_mat, A, simple, uv_hash)
@@ -1221,7 +1234,7 @@ class _Reader:
             base = dict(path=j.spath, points=P[poff_l[k]:poff_l[k + 1]], triangles=tri[t0:t1],
                         face_of_triangle=face_l[t0:t1], normals=normals[t0:t1], uv_sets=uv_sets,
                         material=tri_mat[t0:t1], instances=A[k:k + 1], instance_paths=(j.placements[0][1],),
-                        prototype=j.pkey, receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv,
+                        prototype=j.prototype, receive=receive, texel_density_scale=dens, lightmap_uv=lm_uv,
                         casts_shadows=casts, dropped_faces=nd, corner_fv=corner_fv[t0:t1],
                         n_face_vertices=n_c_l[k], asset_path=None)
             if nd:
@@ -1268,6 +1281,98 @@ class _Reader:
         hsh.feed("instances", A if simple.all() else np.concatenate(
             [np.stack([m for m, _ in j.placements]) for j in jobs]))
         hsh.flush()
+
+    def point_instancer_jobs(self, pi_prim, purpose) -> list:
+        """The mesh jobs of one PointInstancer on the stage: every render mesh of each prototype
+        (walked from its root, visibility and purpose honoured) with one placement per instance
+        that uses it, world = mesh-in-prototype @ instance transform (prototype root's own
+        transform included, USD's ``IncludeProtoXform``) @ instancer world; instances masked
+        by ``inactiveIds`` / ``invisibleIds`` are left out. Warns about what is not expanded."""
+        from pxr import UsdGeom
+
+        PI = UsdGeom.PointInstancer
+        pi, t, path = PI(pi_prim), self.time, str(pi_prim.GetPath())
+        ind = pi.GetProtoIndicesAttr().Get(t)
+        ind = np.asarray(ind, dtype=np.int64).reshape(-1) if ind is not None else np.zeros(0, np.int64)
+        protos = [str(q) for q in pi.GetPrototypesRel().GetForwardedTargets()]
+        # checked here, so that USD's ComputeInstanceTransformsAtTime does not fail with a warning
+        bad = np.flatnonzero((ind < 0) | (ind >= len(protos)))
+        if len(bad):
+            self.warn(path, f"PointInstancer: protoIndices has {len(bad)} value(s) outside [0, {len(protos)}) "
+                            f"(the {len(protos)} prototypes; first at instance {int(bad[0])}); not expanded")
+            return []
+        sizes = {name: len(v) for name, v in (("positions", pi.GetPositionsAttr().Get(t)),
+                                               ("orientations", pi.GetOrientationsAttr().Get(t)),
+                                               ("scales", pi.GetScalesAttr().Get(t))) if v is not None and len(v)}
+        wrong = {name: n for name, n in sizes.items() if n != len(ind)}
+        if wrong or "positions" not in sizes:
+            self.warn(path, f"PointInstancer: {len(ind)} protoIndices but "
+                            + ", ".join(f"{n} {name}" for name, n in (wrong or {"positions": 0}).items())
+                            + "; not expanded")
+            return []
+        xfs = np.asarray(pi.ComputeInstanceTransformsAtTime(t, t, PI.IncludeProtoXform, PI.IgnoreMask),
+                         dtype=np.float64).reshape(-1, 4, 4)
+        if len(xfs) != len(ind):      # pragma: no cover - the sizes were checked above
+            self.warn(path, f"PointInstancer: USD computed {len(xfs)} transforms for {len(ind)} instances; "
+                            f"not expanded")
+            return []
+        keep = np.ones(len(ind), dtype=bool)
+        mask = pi.ComputeMaskAtTime(t)
+        if len(mask):
+            keep &= np.asarray(mask, dtype=bool)
+        finite = np.isfinite(xfs).all(axis=(1, 2))
+        if not finite.all():
+            self.warn(path, f"PointInstancer: {int((~finite & keep).sum())} instance(s) with non-finite "
+                            f"transforms left out")
+            keep &= finite
+        W = _m4(self.xf.GetLocalToWorldTransform(pi_prim))
+        jobs = []
+        for k, ppath in enumerate(protos):
+            sel = np.flatnonzero(keep & (ind == k))
+            if not len(sel):
+                continue
+            root = self.stage.GetPrimAtPath(ppath)
+            if not root or not root.IsValid():
+                self.warn(path, f"PointInstancer prototype {ppath} does not exist; its {len(sel)} instance(s) "
+                                f"are left out")
+                continue
+            inst_world = xfs[sel] @ W                               # (s, 4, 4) instance -> world
+
+            def in_root(q):                    # q's transform in the root's space (the root's own
+                if q == root:                  # transform is in the instance transforms)
+                    return np.eye(4)
+                return _m4(self.xf.ComputeRelativeTransform(q, root)[0])
+
+            n_inst = len(self.instancers)
+            m, nested, lights, _ = self.walk(root, purpose)
+            # one level of scenegraph instancing inside a prototype (an instanceable asset
+            # reference): its prototype's meshes, read through the instance proxies
+            deeper = 0
+            for inst, ipu in nested:
+                if ipu not in RENDER_PURPOSES:
+                    continue
+                key, ipath = str(inst.GetPrototype().GetPath()), str(inst.GetPath())
+                pm, pn, pl_, _ = self.walk(inst.GetPrototype(), ipu)
+                deeper += len(pn) + len(pl_)
+                rel_inst = in_root(inst)
+                for prim, pu, props in pm:
+                    proxy = self.stage.GetPrimAtPath(_reroot(str(prim.GetPath()), key, ipath))
+                    if pu not in RENDER_PURPOSES or not proxy:
+                        continue
+                    mats = (_m4(self.xf.GetLocalToWorldTransform(prim)) @ rel_inst) @ inst_world
+                    jobs.append(_MeshJob(proxy, proxy, [(M, path) for M in mats], None, props, prototype=ppath))
+            n_pi = len(self.instancers) - n_inst
+            del self.instancers[n_inst:]
+            if deeper or n_pi or lights:
+                self.warn(ppath, f"PointInstancer prototype: {n_pi} nested PointInstancer(s), {deeper} nested "
+                                 f"instance(s) or light(s) of its instances and {len(lights)} light(s) inside it "
+                                 f"are not expanded")
+            for prim, pu, props in m:
+                if pu not in RENDER_PURPOSES:
+                    continue
+                mats = in_root(prim) @ inst_world
+                jobs.append(_MeshJob(prim, prim, [(M, path) for M in mats], None, props, prototype=ppath))
+        return jobs
 
     def read_meshes(self, jobs):
         """Read every mesh job in order; returns (groups per job, (_World or None, the job's
@@ -1734,10 +1839,19 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
             binding = proxy if proxy and proxy.IsValid() else prim
             jobs.append(_MeshJob(prim, binding, [(M_rel @ W, ip) for W, ip in pl], pkey, props))
     placements_of = None        # the recursive closure's cell: a cycle that would keep the stage open
+    # point instancers on the stage (those inside instance prototypes are not expanded)
+    for pi_prim, purpose, on_stage in list(rd.instancers):
+        if purpose not in RENDER_PURPOSES:
+            continue
+        if on_stage:
+            jobs.extend(rd.point_instancer_jobs(pi_prim, purpose))
+        else:
+            rd.warn(str(pi_prim.GetPath()), "a PointInstancer inside an instance prototype is not expanded")
 
     mesh_groups, mesh_worlds = rd.read_meshes(jobs)
     mesh_records = []
     mesh_paths = []                          # per record: every instance-proxy path of the mesh
+    pi_records = []                          # the records of point-instanced meshes
     mesh_light_paths = []
     flat_src = []                            # per record: (_World, mesh index in its batch) or None
     for job, groups, world_k in zip(jobs, mesh_groups, mesh_worlds):
@@ -1752,12 +1866,14 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
                 rd.warn(job.shown, "mesh has no triangles after reading; skipped")
                 continue
             if pkey is None:
-                proxies = (spath,)
+                proxies = (spath,) * len(g["instances"])     # (several for a point-instanced mesh)
             else:
                 ipaths = g["instance_paths"]
                 proxies = tuple(_reroot(spath, pkey, ip) for ip in ipaths)
                 g["path"] = proxies[0]
                 g["asset_path"] = _asset_path(stage, ipaths[0], spath, pkey)
+            if pkey is None and job.prototype is not None:
+                pi_records.append(len(mesh_records))
             mesh_records.append(sc.MeshData.from_fields(g))
             flat_src.append(src)
             mesh_paths.append(proxies)
@@ -1813,6 +1929,10 @@ def _read(stage, rd: "_Reader", stage_path: str, time_value: float) -> sc.BakeSc
     doors = rd.read_doors(by_type[schema.DOOR], mesh_paths)
     probes = rd.read_probe_volumes(by_type[schema.PROBE_VOLUME], mesh_paths, mesh_bounds,
                                    (bounds_min, bounds_max), mesh_records)
+    pi_global = [mesh_records[i].path for i in pi_records if mesh_records[i].receive == schema.RECEIVE_GLOBAL_GRID]
+    if pi_global and not any(v.kind == schema.PROBE_GLOBAL for v in probes):
+        rd.warn(pi_global[0], f"{len(pi_global)} point-instanced mesh(es) are lit by the global light grid, but "
+                              f"the stage has no global probe volume: they get no baked light")
     settings = rd.read_settings(by_type[schema.BAKE_SETTINGS])
 
     used = [lyr for lyr in stage.GetUsedLayers() if not lyr.anonymous]
