@@ -338,6 +338,29 @@ def test_point_instancer_bad_data_warns(new_stage, tmp_path, capfd):
     assert "Warning" not in capfd.readouterr().err              # USD itself was not asked to fail
 
 
+def test_path_index_matches_a_scan_of_every_path():
+    """_PathIndex (sorted paths, binary searches) gives what testing every path gives, with
+    siblings that share a prefix (/A/B, /A/B-2, /A/BC) and repeated paths (point instances)."""
+    from uberbake.usd_io.read import _PathIndex
+
+    rng = np.random.default_rng(5)
+    names = ["A", "B", "B-2", "BC", "B_x", "C"]
+    pool = ["/" + "/".join(rng.choice(names, size=rng.integers(1, 4))) for _ in range(60)]
+    mesh_paths = [tuple(rng.choice(pool, size=rng.integers(1, 5))) for _ in range(40)]
+    index = _PathIndex(mesh_paths)
+    for _ in range(200):
+        targets = list(rng.choice(pool + ["/", "/A/", "/Z"], size=rng.integers(1, 4)))
+        roots = [tg.rstrip("/") + "/" for tg in targets]
+        want_i, want_k = [], []
+        for i, paths in enumerate(mesh_paths):
+            hit = tuple(k for k, p in enumerate(paths)
+                        if any(p == tg.rstrip("/") or p.startswith(r) for tg, r in zip(targets, roots)))
+            if hit:
+                want_i.append(i)
+                want_k.append(hit)
+        assert index.under(targets) == (tuple(want_i), tuple(want_k))
+
+
 def test_targets_inside_instances_select_those_instances(new_stage):
     """A local volume targeting one instance of an instanced prop gets that instance's bounds;
     a door leaf inside one instance warns (a leaf is a whole prototype mesh)."""

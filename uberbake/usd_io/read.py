@@ -304,6 +304,37 @@ class _Props:
 _NO_PROPS = _Props(())
 
 
+class _PathIndex:
+    """Every (path, mesh, instance) of ``mesh_paths`` (per mesh one path per instance), sorted by
+    path, for the prim-path queries of door leaves and probe-volume targets."""
+
+    def __init__(self, mesh_paths):
+        self.source = mesh_paths
+        rows = sorted((p, i, k) for i, paths in enumerate(mesh_paths) for k, p in enumerate(paths))
+        self.paths = [r[0] for r in rows]
+        self.rows = rows
+
+    def under(self, targets):
+        """(mesh indices, per mesh its instance indices), ascending, of the paths equal to or
+        below any of ``targets`` (a path below ``/A/B`` starts with ``/A/B/``)."""
+        import bisect
+
+        hits: dict[int, set] = {}
+        for tg in targets:
+            tg = tg.rstrip("/") or "/"
+            root = tg if tg == "/" else tg + "/"
+            j = bisect.bisect_left(self.paths, tg)
+            if j < len(self.paths) and self.paths[j] == tg:
+                for q in range(j, bisect.bisect_right(self.paths, tg)):
+                    hits.setdefault(self.rows[q][1], set()).add(self.rows[q][2])
+            j = bisect.bisect_left(self.paths, root)
+            while j < len(self.paths) and self.paths[j].startswith(root):
+                hits.setdefault(self.rows[j][1], set()).add(self.rows[j][2])
+                j += 1
+        idx = sorted(hits)
+        return tuple(idx), tuple(tuple(sorted(hits[i])) for i in idx)
+
+
 class _MeshJob:
     """One mesh to read: the prim, where its material binding is looked up, its placements
     [(world_from_object (4,4), instance path)], its ``_Props``, and what
@@ -501,6 +532,8 @@ class _Reader:
         self.any_binding = False
         self.props_cache: dict[tuple, _Props] = {}   # authored property names -> _Props (walk)
         self.instancers: list = []                # (PointInstancer prim, purpose, on the stage itself)
+        self._path_index: _PathIndex | None = None
+        self._sdf_cache: tuple | None = None
         self.mesh_hash = _MeshHash()
         self._sink: list | None = None            # where warn() goes while a mesh is being read
 
@@ -869,9 +902,18 @@ class _Reader:
         if not has_expr and len(rules) == 1 and rules.get(Sdf.Path("/")) == "expandPrims":
             return np.ones(n, dtype=bool)
         mask = np.zeros(n, dtype=bool)
-        for i, paths in enumerate(mesh_paths):
-            mask[i] = any(query.IsPathIncluded(Sdf.Path(p)) for p in paths)
+        for i, paths in enumerate(self._sdf_paths(mesh_paths)):
+            mask[i] = any(query.IsPathIncluded(p) for p in paths)
         return mask
+
+    def _sdf_paths(self, mesh_paths):
+        """Per mesh its distinct instance paths as ``Sdf.Path`` (made once per read: a point-
+        instanced mesh repeats one path for every instance)."""
+        from pxr import Sdf
+
+        if self._sdf_cache is None or self._sdf_cache[0] is not mesh_paths:
+            self._sdf_cache = (mesh_paths, [tuple(Sdf.Path(p) for p in dict.fromkeys(paths)) for paths in mesh_paths])
+        return self._sdf_cache[1]
 
     # -- meshes
     def lightmap_settings(self, prim):
@@ -1457,10 +1499,11 @@ class _Reader:
         from pxr import Sdf, Usd
 
         out = []
+        light_paths = [Sdf.Path(L.path) for L in lights]
         for prim in prims:
             coll = Usd.CollectionAPI(prim, schema.LIGHT_SET_COLLECTION)
             query = coll.ComputeMembershipQuery()
-            members = tuple(i for i, L in enumerate(lights) if query.IsPathIncluded(Sdf.Path(L.path)))
+            members = tuple(i for i, p in enumerate(light_paths) if query.IsPathIncluded(p))
             dyn = bool(self.attr_or_fallback(prim, schema.LIGHT_SET_DYNAMIC))
             w = np.asarray(self.attr_or_fallback(prim, schema.LIGHT_SET_DEFAULT_WEIGHT), dtype=np.float64)
             if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -1480,21 +1523,20 @@ class _Reader:
     def _meshes_under(self, targets, mesh_paths):
         return self._instances_under(targets, mesh_paths)[0]
 
-    @staticmethod
-    def _instances_under(targets, mesh_paths):
-        """(mesh indices, per mesh the tuple of its instance indices) at or under ``targets``.
+    def _instances_under(self, targets, mesh_paths):
+        """(mesh indices, per mesh the tuple of its instance indices) at or under ``targets``,
+        both ascending.
 
         mesh_paths[i] holds one path per instance of mesh i (the instance proxy's), so a
-        target inside one instance of an instanced prop selects that instance only."""
-        idx, inst = [], []
-        roots = [tg.rstrip("/") + "/" for tg in targets]
-        for i, paths in enumerate(mesh_paths):
-            hit = tuple(k for k, p in enumerate(paths)
-                        if any(p == tg or p.startswith(r) for tg, r in zip(targets, roots)))
-            if hit:
-                idx.append(i)
-                inst.append(hit)
-        return tuple(idx), tuple(inst)
+        target inside one instance of an instanced prop selects that instance only. The paths
+        are sorted once (``_PathIndex``); each target is then two binary searches and its hits
+        (the doors and probe volumes of a level ask ~60 times: a scan of every path for each took
+        half of a 6x6 generated level's read)."""
+        if not targets:
+            return (), ()
+        if self._path_index is None or self._path_index.source is not mesh_paths:
+            self._path_index = _PathIndex(mesh_paths)
+        return self._path_index.under(targets)
 
     def _box(self, prim, name_min, name_max, required=True):
         lo, hi = self.authored(prim, name_min), self.authored(prim, name_max)
@@ -1677,9 +1719,7 @@ def _flat_arrays(mesh_records, flat_src, counts) -> dict:
         # transform the points once per instance, then gather the corners into the flat array
         Wp = np.matmul(m.points[None], m.instances[:, :3, :3]) + m.instances[:, None, 3, :3]   # (k, v, 3)
         sl = slice(o, o + t * k)
-        out = tri_vertices[sl].reshape(k, t, 3, 3)
-        for jj in range(k):
-            np.take(Wp[jj], m.triangles, axis=0, out=out[jj], mode="clip")
+        np.take(Wp, m.triangles, axis=1, out=tri_vertices[sl].reshape(k, t, 3, 3), mode="clip")
         tri_mesh[sl] = i
         tri_local[sl] = np.tile(np.arange(t, dtype=np.int32), k)
         tri_instance[sl] = np.repeat(np.arange(k, dtype=np.int32), t)
