@@ -361,6 +361,44 @@ def test_path_index_matches_a_scan_of_every_path():
         assert index.under(targets) == (tuple(want_i), tuple(want_k))
 
 
+def test_light_set_members_match_usd_membership_of_every_light(new_stage):
+    """read_light_sets asks USD only about the lights under a path with an include rule (or
+    every light for an expression); the members are those USD's query includes, whatever the
+    collection's shape: a scope with an exclude, explicitOnly, includeRoot, an expression, a
+    collection that includes another set's collection."""
+    from uberbake.usd_io.authoring import define_light_set
+
+    s = new_stage()
+    unit_quad(s, "/World/Floor")
+    for room in ("A", "B", "B2"):
+        for k in range(3):
+            UsdLux.SphereLight.Define(s, f"/World/{room}/Lights/L{k}")
+    UsdLux.SphereLight.Define(s, "/World/Lamp")
+    define_light_set(s, "/Sets/RoomB", ["/World/B"])
+    api = Usd.CollectionAPI(s.GetPrimAtPath("/Sets/RoomB"), schema.LIGHT_SET_COLLECTION)
+    api.CreateExcludesRel().AddTarget("/World/B/Lights/L1")
+    exp = define_light_set(s, "/Sets/Explicit", ["/World/A/Lights/L2"])
+    Usd.CollectionAPI(exp, schema.LIGHT_SET_COLLECTION).CreateExpansionRuleAttr("explicitOnly")
+    root = define_light_set(s, "/Sets/All")
+    Usd.CollectionAPI(root, schema.LIGHT_SET_COLLECTION).CreateIncludeRootAttr(True)
+    define_light_set(s, "/Sets/Expr", expression="/World/B2/Lights/L*")
+    nest = define_light_set(s, "/Sets/Nest", ["/World/Lamp"])
+    Usd.CollectionAPI(nest, schema.LIGHT_SET_COLLECTION).GetIncludesRel().AddTarget(
+        f"/Sets/RoomB.collection:{schema.LIGHT_SET_COLLECTION}")
+    scene = read_stage(s)
+    paths = [L.path for L in scene.lights]
+    for ls in scene.light_sets:
+        q = Usd.CollectionAPI(s.GetPrimAtPath(ls.path), schema.LIGHT_SET_COLLECTION).ComputeMembershipQuery()
+        want = tuple(i for i, p in enumerate(paths) if q.IsPathIncluded(Sdf.Path(p)))
+        assert ls.lights == want, ls.path
+    got = {ls.path: sorted(paths[i] for i in ls.lights) for ls in scene.light_sets}
+    assert got["/Sets/RoomB"] == ["/World/B/Lights/L0", "/World/B/Lights/L2"]
+    assert got["/Sets/Explicit"] == ["/World/A/Lights/L2"]
+    assert len(got["/Sets/All"]) == 10
+    assert got["/Sets/Expr"] == [f"/World/B2/Lights/L{k}" for k in range(3)]
+    assert got["/Sets/Nest"] == ["/World/B/Lights/L0", "/World/B/Lights/L2", "/World/Lamp"]
+
+
 def test_targets_inside_instances_select_those_instances(new_stage):
     """A local volume targeting one instance of an instanced prop gets that instance's bounds;
     a door leaf inside one instance warns (a leaf is a whole prototype mesh)."""

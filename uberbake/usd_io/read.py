@@ -1500,10 +1500,20 @@ class _Reader:
 
         out = []
         light_paths = [Sdf.Path(L.path) for L in lights]
+        by_path = _PathIndex([(L.path,) for L in lights])
         for prim in prims:
             coll = Usd.CollectionAPI(prim, schema.LIGHT_SET_COLLECTION)
             query = coll.ComputeMembershipQuery()
-            members = tuple(i for i, p in enumerate(light_paths) if query.IsPathIncluded(p))
+            # USD decides membership; the lights asked are those at or below a path the query
+            # has an include rule for (every light when a membership expression is authored), so
+            # a level's sets x lights questions shrink to a few per set
+            expr = coll.GetMembershipExpressionAttr()
+            if expr and expr.HasAuthoredValue() and str(expr.Get() or "").strip():
+                cand = range(len(lights))
+            else:
+                roots = [str(r) for r, rule in query.GetAsPathExpansionRuleMap().items() if rule != "exclude"]
+                cand = by_path.under(roots)[0]
+            members = tuple(i for i in cand if query.IsPathIncluded(light_paths[i]))
             dyn = bool(self.attr_or_fallback(prim, schema.LIGHT_SET_DYNAMIC))
             w = np.asarray(self.attr_or_fallback(prim, schema.LIGHT_SET_DEFAULT_WEIGHT), dtype=np.float64)
             if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w < 0):
