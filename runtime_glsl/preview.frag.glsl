@@ -6,8 +6,9 @@
 //
 // Variants: UBER_ENCODING_AHD, or UBER_ENCODING_SH with UBER_SH_COEFFS = 4 | 9;
 // UBER_PREVIEW_COVERAGE writes front-face coverage instead of radiance.
-// Triangles without a lightmap (page < 0) get E = unlit_irradiance; back faces
-// (clockwise on screen) are black.
+// Triangles without a lightmap (page < 0) get E = the probes' irradiance,
+// interpolated from their corners (0 for meshes no grid lights) + unlit_irradiance;
+// back faces (clockwise on screen) are black.
 #include "decode.glsl"
 
 #if defined(UBER_ENCODING_AHD)
@@ -27,6 +28,7 @@ in vec2 v_uv;
 flat in int v_page;
 flat in vec3 v_albedo;
 flat in vec3 v_emissive;
+in vec3 v_irradiance;
 
 out vec4 f_radiance;
 
@@ -68,6 +70,6 @@ void main()
         return;
     }
     vec3 n = uber_normalize_or(v_normal, vec3(0.0, 0.0, 1.0));
-    vec3 E = v_page >= 0 ? lightmap_irradiance(n) : unlit_irradiance;
+    vec3 E = v_page >= 0 ? lightmap_irradiance(n) : v_irradiance + unlit_irradiance;
     f_radiance = vec4(v_albedo * UBER_INV_PI * E + v_emissive, 1.0);
 }

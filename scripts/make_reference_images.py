@@ -65,12 +65,12 @@ def make_docs() -> None:
         runs = [
             [cb, "-o", os.path.join(DOC_IMAGES, "cornell_preview.png"), "--width", "400", "--height", "300"],
             [lv, "-o", os.path.join(DOC_IMAGES, "level_preview.png"), "--back-faces", "cull",
-             "--width", "480", "--height", "360", "--unlit-irradiance", "1.0"],
+             "--width", "480", "--height", "360"],
             [lv, "-o", os.path.join(DOC_IMAGES, "level_alarm.png"), "--back-faces", "cull",
-             "--width", "480", "--height", "360", "--unlit-irradiance", "1.0",
+             "--width", "480", "--height", "360",
              "--weights", "Hall_Ceiling=0,Storage_Ceiling=0,Storage_Alarm=1"],
             [lv, "-o", os.path.join(DOC_IMAGES, "level_sheet.png"), "--back-faces", "cull", "--sets-sheet",
-             "--width", "192", "--height", "128", "--unlit-irradiance", "1.0"],
+             "--width", "192", "--height", "128"],
         ]
         for args in runs:
             if main(["preview", *args]) != 0:

@@ -191,6 +191,48 @@ def test_unlit_triangles_and_auto_camera(ctx):
         assert np.all(np.isfinite(img)) and np.any(img > 0)
 
 
+def test_grid_lit_meshes_are_shaded_from_their_probes(ctx, monkeypatch):
+    """A mesh without a lightmap that receives from a grid gets the probes' irradiance at its
+    corners, interpolated: with a field E(x) linear across the quad, every pixel is
+    albedo / pi * E at the pixel's x (the quad faces the camera, so perspective-correct
+    interpolation is linear on screen). A lightmap-receive mesh without a page stays unlit, and
+    unlit_irradiance is added on top of the probes'."""
+    import uberbake.probes.query as pq
+
+    calls = []
+
+    def field(probes, points, normals, **kw):
+        assert probes == "probes-of-the-state"
+        calls.append(len(points))
+        x = np.asarray(points)[:, 0]
+        E = np.stack([1.0 + 0.5 * x, 2.0 + 0.25 * x, 0.5 + 0.0 * x], 1) * np.pi
+        return E, np.array(["globalGrid"] * len(points))
+
+    monkeypatch.setattr(pq, "sample_probes", field)
+    p, t = quad(2.0, 2.0)
+    for receive, lit in (("globalGrid", True), ("localGrid", True), ("lightmap", False)):
+        scene = scene_from_meshes([make_mesh("/Q", p, t, material=0, receive=receive)],
+                                  materials=[material("/M0", (0.8, 0.6, 0.4))], up_axis="Y")
+        T = scene.n_triangles
+        bake = BakeData(bake_path="<test>", stage_path="<test>", info={}, scene=scene, encoding="ahd",
+                        pages=[ahd_page(0.5, 1.0, (0, 0, 1))], tri_page=np.full(T, -1, np.int32),
+                        tri_uv_px=np.zeros((T, 3, 2), np.float32))
+        img = render(bake, ctx, probes="probes-of-the-state")
+        _, inside, margin = pixel_uv_px()
+        j = (np.arange(W_IMG) + 0.5) / W_IMG * 2 - 1
+        x = np.broadcast_to(j[None, :] * np.tan(np.radians(FOV) / 2) * 3.0 * W_IMG / H_IMG, inside.shape)
+        want = np.stack([1.0 + 0.5 * x, 2.0 + 0.25 * x, 0.5 + 0.0 * x], -1) * np.array([0.8, 0.6, 0.4])
+        sel = inside & ~margin
+        if lit:
+            np.testing.assert_allclose(img[sel], want[sel], rtol=1e-4, atol=1e-5)
+            assert np.all(img[~inside & ~margin] == 0.0)
+            more = render(bake, ctx, probes="probes-of-the-state", unlit_irradiance=np.pi)
+            np.testing.assert_allclose(more[sel], want[sel] + np.array([0.8, 0.6, 0.4]), rtol=1e-4, atol=1e-5)
+        else:
+            assert np.all(img == 0.0)
+    assert calls and all(n == 2 * 3 for n in calls)        # one query per corner of the 2 triangles
+
+
 def test_bad_inputs_raise(ctx):
     from uberbake.errors import UberBakeError
 

@@ -116,16 +116,7 @@ class Bake:
     def probes_for(self, weights: dict | None = None, *, base_only: bool = False):
         """The probe grids (a ProbeBake) for a state of the sets (see ``pages_for``): the
         stored base probes plus each set's stored probe values times its weight."""
-        d = self.data
-        sets = d.sets
-        if d.probes is None or base_only or sets is None or \
-                not any(getattr(c, "probes", None) is not None for c in sets.contributions):
-            return d.probes
-        weights = weights or {}
-        check_weight_names(sets.contributions, weights, d.bake_path)
-        from uberbake.bake.probe_sets import combine_probes
-
-        return combine_probes(d.probes, sets.contributions, weights)
+        return probes_for_state(self.data, weights, base_only=base_only)
 
     def sample(self, points, normals, weights=None, *, base_only: bool = False) -> SampleResult:
         """Irradiance (n,3) at points (n,3) for normals (n,3), plus which storage answered.
@@ -162,6 +153,20 @@ class Bake:
                                                  nq[rest])
         out = np.where(np.isfinite(out), out, 0.0)
         return SampleResult(irradiance=out, source=src.astype(str))
+
+
+def probes_for_state(data, weights: dict | None = None, *, base_only: bool = False):
+    """The probe grids (a ProbeBake, or None) of a read bake (``read_bake.BakeData``) for a state
+    of its sets: the stored base probes plus each set's stored probe values times its weight."""
+    sets = data.sets
+    if data.probes is None or base_only or sets is None or \
+            not any(getattr(c, "probes", None) is not None for c in sets.contributions):
+        return data.probes
+    weights = weights or {}
+    check_weight_names(sets.contributions, weights, data.bake_path)
+    from uberbake.bake.probe_sets import combine_probes
+
+    return combine_probes(data.probes, sets.contributions, weights)
 
 
 def check_weight_names(contributions, weights: dict, file=None) -> None:

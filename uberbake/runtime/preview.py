@@ -147,30 +147,38 @@ def _world_normals(scene) -> np.ndarray:
     return out[:T]
 
 
-def vertex_data(bake_data, page_size) -> np.ndarray:
+def vertex_data(bake_data, page_size, probes=None) -> np.ndarray:
     """Interleaved vertex records of every flat triangle, 3 per triangle.
 
     Parameters
     ----------
     bake_data : BakeData
     page_size : (W, H) of the (padded) page texture array
+    probes : ProbeBake or None
+        Probe grids that light the triangles without a lightmap page of meshes that
+        receive from a grid (``localGrid`` / ``globalGrid``): their corners get the
+        probes' irradiance (``uberbake.probes.query.sample_probes``, 0 where no grid
+        answers). None: 0.
 
     Returns
     -------
     structured (3 T,) array: position (3,) f4, normal (3,) f4, uv (2,) f4,
-    page i4, albedo (3,) f4, emissive (3,) f4.
+    page i4, albedo (3,) f4, emissive (3,) f4, irradiance (3,) f4.
     """
     scene = bake_data.scene
     T = scene.n_triangles
     dt = np.dtype([("position", "<f4", 3), ("normal", "<f4", 3), ("uv", "<f4", 2), ("page", "<i4"),
-                   ("albedo", "<f4", 3), ("emissive", "<f4", 3)])
+                   ("albedo", "<f4", 3), ("emissive", "<f4", 3), ("irradiance", "<f4", 3)])
     rec = np.zeros((T, 3), dt)
     if T == 0:
         return rec.reshape(-1)
     rec["position"] = scene.tri_vertices
-    rec["normal"] = _world_normals(scene)
+    normals = _world_normals(scene)
+    rec["normal"] = normals
     page = np.asarray(bake_data.tri_page, np.int64).reshape(T)
     page = np.where((page >= 0) & (page < len(bake_data.pages)), page, -1)
+    if probes is not None and not getattr(probes, "empty", False):
+        rec["irradiance"] = _probe_irradiance(scene, page, normals, probes)
     uv = np.asarray(bake_data.tri_uv_px, np.float64).reshape(T, 3, 2) / np.asarray(page_size, np.float64)
     uv = np.where(np.isfinite(uv) & (page >= 0)[:, None, None], uv, 0.0)
     rec["uv"] = uv
@@ -183,6 +191,22 @@ def vertex_data(bake_data, page_size) -> np.ndarray:
     rec["albedo"] = np.nan_to_num(diffuse[mi], nan=0.0, posinf=0.0, neginf=0.0)[:, None, :]
     rec["emissive"] = np.nan_to_num(emissive[mi], nan=0.0, posinf=0.0, neginf=0.0)[:, None, :]
     return rec.reshape(-1)
+
+
+def _probe_irradiance(scene, page, normals, probes) -> np.ndarray:
+    """(T, 3, 3) irradiance at the corners of the triangles without a page of grid-lit meshes
+    (others 0), from the probe grids, finite and >= 0."""
+    from uberbake.probes.query import sample_probes
+
+    out = np.zeros((len(page), 3, 3))
+    grid = np.array([m.receive in ("localGrid", "globalGrid") for m in scene.meshes] + [False])
+    tm = np.asarray(scene.tri_mesh, np.int64)
+    sel = np.flatnonzero((page < 0) & grid[np.where((tm >= 0) & (tm < len(scene.meshes)), tm, -1)])
+    if sel.size:
+        pts = np.asarray(scene.tri_vertices, np.float64)[sel].reshape(-1, 3)
+        E, _ = sample_probes(probes, pts, normals[sel].reshape(-1, 3))
+        out[sel] = np.clip(np.nan_to_num(E, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None).reshape(-1, 3, 3)
+    return out
 
 
 # ---------------------------------------------------------------- pages
@@ -267,8 +291,8 @@ class _Renderer:
         if len(verts):
             vbo = ctx.buffer(verts.tobytes())
             self.objs.append(vbo)
-            fmt = "3f 3f 2f 1i 3f 3f".split()
-            attrs = ["in_position", "in_normal", "in_uv", "in_page", "in_albedo", "in_emissive"]
+            fmt = "3f 3f 2f 1i 3f 3f 3f".split()
+            attrs = ["in_position", "in_normal", "in_uv", "in_page", "in_albedo", "in_emissive", "in_irradiance"]
             for mode, p in self.progs.items():
                 # Attributes the compiler removed become padding.
                 parts = [f if a in p else f"{f[:-1]}x4" for f, a in zip(fmt, attrs)]
@@ -331,7 +355,8 @@ def _auto_camera(renderer: _Renderer, scene, width: int, height: int, cull: bool
 
 
 def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 480, weights=None,
-                   pages=None, unlit_irradiance=0.0, back_faces: str = "black", ctx=None) -> np.ndarray:
+                   pages=None, probes=None, unlit_irradiance=0.0, back_faces: str = "black",
+                   ctx=None) -> np.ndarray:
     """Render a bake with its materials and baked lighting.
 
     Parameters
@@ -358,9 +383,15 @@ def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 48
     pages : list of dict channel -> (H, W) float or None
         Pages to shade with instead of ``bake_data.pages`` (same layout), e.g.
         ``BakeRuntime.pages()``.
+    probes : ProbeBake or None
+        Probe grids that light the meshes without a lightmap that receive from a
+        grid (``localGrid`` / ``globalGrid``), instead of those of ``weights`` (the
+        stored base without weights): evaluated per triangle corner
+        (``uberbake.probes.query.sample_probes``) and interpolated.
     unlit_irradiance : float or (3,) float
-        Irradiance given to triangles without a lightmap (page -1); 0 draws
-        them black (plus their emission).
+        Irradiance added to triangles without a lightmap (page -1), on top of
+        their probes' (0 for meshes no grid lights); 0 draws those black (plus
+        their emission).
     back_faces : 'black' | 'cull'
         'black' (default): back faces are drawn black and occlude; 'cull': they are
         not drawn, a cutaway that looks into closed rooms from outside (their outer
@@ -396,9 +427,13 @@ def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 48
     if not auto:
         clip_from_world, _, _ = camera_matrices(camera, width, height, scene.bounds_min, scene.bounds_max)
 
+    if probes is None:
+        from uberbake.query import probes_for_state
+
+        probes = probes_for_state(bake_data, weights)
     slots, defines = _slots(bake_data.encoding, pages)
     arrays, page_size = _page_arrays(pages, slots)
-    verts = vertex_data(bake_data, page_size)
+    verts = vertex_data(bake_data, page_size, probes)
 
     own = ctx is None
     if own:
@@ -412,7 +447,7 @@ def render_preview(bake_data, *, camera=None, width: int = 640, height: int = 48
                 runtime.set_weights(weights)
                 pages = runtime.pages()
             arrays, page_size = _page_arrays(pages, slots)
-            verts = vertex_data(bake_data, page_size)
+            verts = vertex_data(bake_data, page_size, probes)
         renderer = _Renderer(ctx, bake_data.encoding, arrays, defines, verts, unlit)
         if auto:
             camera = _auto_camera(renderer, scene, width, height, cull)
@@ -436,6 +471,7 @@ def render_sets_sheet(bake_data, *, camera=None, width: int = 320, height: int =
     ``'<name> (<kind>)'``. Returns (sheet (H', W', 3) float32 from `contact_sheet`,
     labels). `UberBakeError` for a bake without sets.
     """
+    from uberbake.query import probes_for_state
     from uberbake.runtime import glsl
     from uberbake.runtime.bake_runtime import BakeRuntime
 
@@ -448,10 +484,11 @@ def render_sets_sheet(bake_data, *, camera=None, width: int = 320, height: int =
     try:
         with BakeRuntime(bake_data.bake_path, ctx=ctx, data=bake_data) as rt:
             for s in [None] + list(rt.sets):
-                rt.set_weights({o.path: (1.0 if s is not None and o.index == s.index else 0.0) for o in rt.sets})
+                w = {o.path: (1.0 if s is not None and o.index == s.index else 0.0) for o in rt.sets}
+                rt.set_weights(w)
                 tiles.append(render_preview(bake_data, camera=camera, width=width, height=height,
-                                            pages=rt.pages(), unlit_irradiance=unlit_irradiance,
-                                            back_faces=back_faces, ctx=ctx))
+                                            pages=rt.pages(), probes=probes_for_state(bake_data, w),
+                                            unlit_irradiance=unlit_irradiance, back_faces=back_faces, ctx=ctx))
                 labels.append("base" if s is None else f"{s.name} ({s.kind})")
     finally:
         if own:
