@@ -176,3 +176,24 @@ def test_area_helpers_closed_forms():
     assert lux.cylinder_area(1.0, 2.0, shear) == pytest.approx(4 * math.pi, rel=1e-9)   # sheared along the axis
     assert lux.distant_size_factor(0.0) == 1.0
     assert lux.disk_area(1.0, M) == pytest.approx(math.pi)
+
+
+def test_sphere_area_of_a_similarity_skips_the_svd_and_agrees_with_it(monkeypatch):
+    """A rotation times a uniform scale gives 4 pi (r s)^2 without an SVD; anything else (a
+    non-uniform scale, a shear) still goes through the singular values."""
+    rng = np.random.default_rng(4)
+    svd = np.linalg.svd
+    calls = []
+    monkeypatch.setattr(np.linalg, "svd", lambda *a, **k: (calls.append(1), svd(*a, **k))[1])
+    for _ in range(50):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        s = 10 ** rng.uniform(-3, 3)
+        M = np.eye(4)
+        M[:3, :3] = q * s
+        M[3, :3] = rng.normal(size=3) * 100
+        assert lux.sphere_area(0.7, M) == pytest.approx(4 * math.pi * (0.7 * s) ** 2, rel=1e-12)
+    assert not calls
+    M = np.eye(4)
+    M[:3, :3] = np.diag([1.0, 1.0, 1.0 + 1e-9])          # off by more than the 1e-12 tolerance
+    assert lux.sphere_area(1.0, M) == pytest.approx(lux.ellipsoid_area(1.0, 1.0, 1.0 + 1e-9), rel=1e-12)
+    assert len(calls) == 1

@@ -55,8 +55,23 @@ def ellipsoid_area(a: float, b: float, c: float) -> float:
 
 
 def sphere_area(radius: float, world_from_light: np.ndarray) -> float:
-    """World-space area of a SphereLight: the ellipsoid r * (singular values of the transform)."""
-    sv = np.linalg.svd(_linear_part(world_from_light), compute_uv=False)
+    """World-space area of a SphereLight: the ellipsoid r * (singular values of the transform).
+
+    A rotation times a uniform scale s (rows orthogonal, of equal length to 1e-12: the usual
+    light transform) has every singular value s, so the area is 4 pi (r s)^2 without an SVD."""
+    a = _linear_part(world_from_light)
+    r0, r1, r2 = a.tolist()
+
+    def dot(u, v):
+        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+    n2 = (dot(r0, r0), dot(r1, r1), dot(r2, r2))
+    hi = max(n2)
+    if hi > 0.0 and min(n2) >= hi * (1.0 - 1e-12) and \
+            max(abs(dot(r0, r1)), abs(dot(r0, r2)), abs(dot(r1, r2))) <= 1e-12 * hi:
+        s = math.sqrt(hi)
+        return ellipsoid_area(radius * s, radius * s, radius * s)
+    sv = np.linalg.svd(a, compute_uv=False)
     return ellipsoid_area(*(radius * sv))
 
 

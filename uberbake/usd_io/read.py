@@ -281,10 +281,13 @@ class _Props:
     ``:indices`` is authored).
     lm_default : none of the lightmap settings is authored (``_LM_DEFAULT`` applies).
     binding : some name starts with ``material:binding`` (the walk's ``any_binding``).
+    light_link, shadow_link : some ``collection:lightLink`` / ``collection:shadowLink`` property
+    is authored (else a light's link collection includes everything, UsdLux's fallback).
     """
 
     __slots__ = ("visibility", "purpose", "binding", "points", "counts", "indices", "holes", "orientation",
-                 "subdiv", "pv_normals", "normals", "display_color", "uv", "lm_default")
+                 "subdiv", "pv_normals", "normals", "display_color", "uv", "lm_default", "light_link",
+                 "shadow_link")
 
     def __init__(self, names):
         have = frozenset(names)
@@ -299,6 +302,9 @@ class _Props:
         self.uv = tuple((n, n[9:], n + ":indices" in have) for n in names
                         if n.startswith("primvars:") and not n.endswith(":indices") and n not in _NOT_UV)
         self.lm_default = _LM_SET.isdisjoint(have)
+        # a light's link collections with nothing authored are UsdLux's default (every object)
+        self.light_link = any(n.startswith("collection:lightLink") for n in names)
+        self.shadow_link = any(n.startswith("collection:shadowLink") for n in names)
 
 
 _NO_PROPS = _Props(())
@@ -533,6 +539,7 @@ class _Reader:
         self.props_cache: dict[tuple, _Props] = {}   # authored property names -> _Props (walk)
         self.instancers: list = []                # (PointInstancer prim, purpose, on the stage itself)
         self._path_index: _PathIndex | None = None
+        self.light_props: dict = {}               # light prim -> _Props (walk)
         self._sdf_cache: tuple | None = None
         self.mesh_hash = _MeshHash()
         self._sink: list | None = None            # where warn() goes while a mesh is being read
@@ -618,6 +625,7 @@ class _Reader:
                 self.subset_parents.add(str(prim.GetPath().GetParentPath()))
             if prim.HasAPI(light_api) and not prim.IsA(mesh_t):
                 lights.append(prim)
+                self.light_props[prim] = props
                 continue
             if prim.IsA(mesh_t):
                 meshes.append((prim, purpose, props))
@@ -777,7 +785,7 @@ class _Reader:
         color = api.GetColorAttr().Get(t)
         intensity = 1.0 if intensity is None else float(intensity)
         exposure = 0.0 if exposure is None else float(exposure)
-        color = np.ones(3) if color is None else np.asarray(color, dtype=np.float64)
+        color = (1.0, 1.0, 1.0) if color is None else tuple(float(c) for c in color)
         path = str(prim.GetPath())
         if not math.isfinite(intensity) or intensity < 0.0:
             raise errors.LightError(f"inputs:intensity must be finite and >= 0, got {intensity}",
@@ -785,9 +793,10 @@ class _Reader:
         if not math.isfinite(exposure):
             raise errors.LightError(f"inputs:exposure must be finite, got {exposure}",
                                     file=_where(prim, api.GetExposureAttr(), t), prim=path)
-        if not np.all(np.isfinite(color)) or np.any(color < 0.0):
+        if len(color) != 3 or not all(math.isfinite(c) and c >= 0.0 for c in color):
             raise errors.LightError(f"inputs:color must be finite and >= 0, got {tuple(color)}",
                                     file=_where(prim, api.GetColorAttr(), t), prim=path)
+        color = np.array(color)
         temp_rgb = None
         if api.GetEnableColorTemperatureAttr().Get(t):
             temp = api.GetColorTemperatureAttr().Get(t)
@@ -884,8 +893,15 @@ class _Reader:
             raise self.schema_error(prim, schema.LIGHT_DIRECT,
                                     f"must be '{schema.DIRECT_BAKED}' or '{schema.DIRECT_RUNTIME}', got {direct!r}")
         api = UsdLux.LightAPI(prim)
-        light_link = self.link_mask(api.GetLightLinkCollectionAPI(), mesh_paths)
-        shadow_link = self.link_mask(api.GetShadowLinkCollectionAPI(), mesh_paths)
+        props = self.light_props.get(prim)
+        if props is not None and not props.light_link:
+            light_link = np.ones(len(mesh_paths), dtype=bool)
+        else:
+            light_link = self.link_mask(api.GetLightLinkCollectionAPI(), mesh_paths)
+        if props is not None and not props.shadow_link:
+            shadow_link = np.ones(len(mesh_paths), dtype=bool)
+        else:
+            shadow_link = self.link_mask(api.GetShadowLinkCollectionAPI(), mesh_paths)
         return sc.Light(path=path, kind=kind, world_from_light=M, radiance=radiance,
                         direct=str(direct), light_link=light_link, shadow_link=shadow_link,
                         diffuse=diffuse, **kw)
