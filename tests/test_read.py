@@ -336,6 +336,11 @@ def test_point_instancer_bad_data_warns(new_stage, tmp_path, capfd):
     assert any("1 instance(s) with non-finite transforms left out" in d.message for d in scene.diagnostics)
     assert np.isfinite(scene.tri_vertices).all() and scene.n_triangles == 2
     assert "Warning" not in capfd.readouterr().err              # USD itself was not asked to fail
+    pi.CreatePositionsAttr([(0, 0, 0), (1, 0, 0)])
+    pi.GetPrototypesRel().SetTargets(["/World", "/World/Scatter/Protos/Quad"])
+    scene = read_stage(s)
+    assert any("prototype /World contains the instancer itself" in d.message for d in scene.diagnostics)
+    assert [m.path for m in scene.meshes if m.path.startswith("/World/Scatter")] == ["/World/Scatter/Protos/Quad"]
 
 
 def test_path_index_matches_a_scan_of_every_path():

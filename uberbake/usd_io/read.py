@@ -1394,6 +1394,10 @@ class _Reader:
                 self.warn(path, f"PointInstancer prototype {ppath} does not exist; its {len(sel)} instance(s) "
                                 f"are left out")
                 continue
+            if path == ppath or path.startswith(ppath.rstrip("/") + "/"):
+                self.warn(path, f"PointInstancer prototype {ppath} contains the instancer itself (an error in "
+                                f"USD); its {len(sel)} instance(s) are left out")
+                continue
             inst_world = xfs[sel] @ W                               # (s, 4, 4) instance -> world
 
             def in_root(q):                    # q's transform in the root's space (the root's own
