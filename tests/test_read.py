@@ -337,6 +337,12 @@ def test_point_instancer_bad_data_warns(new_stage, tmp_path, capfd):
     assert np.isfinite(scene.tri_vertices).all() and scene.n_triangles == 2
     assert "Warning" not in capfd.readouterr().err              # USD itself was not asked to fail
     pi.CreatePositionsAttr([(0, 0, 0), (1, 0, 0)])
+    s.OverridePrim("/World/Scatter/Protos/Ghost")
+    UsdGeom.Imageable(s.GetPrimAtPath("/World/Scatter/Protos/Tri")).MakeInvisible()
+    pi.GetPrototypesRel().SetTargets(["/World/Scatter/Protos/Ghost", "/World/Scatter/Protos/Tri"])
+    scene = read_stage(s)
+    assert {d.prim for d in scene.diagnostics if "prototype has no render mesh" in d.message} == {
+        "/World/Scatter/Protos/Ghost", "/World/Scatter/Protos/Tri"}
     pi.GetPrototypesRel().SetTargets(["/World", "/World/Scatter/Protos/Quad"])
     scene = read_stage(s)
     assert any("prototype /World contains the instancer itself" in d.message for d in scene.diagnostics)

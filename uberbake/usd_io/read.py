@@ -1405,7 +1405,7 @@ class _Reader:
                     return np.eye(4)
                 return _m4(self.xf.ComputeRelativeTransform(q, root)[0])
 
-            n_inst = len(self.instancers)
+            n_inst, n_jobs = len(self.instancers), len(jobs)
             m, nested, lights, _ = self.walk(root, purpose)
             # one level of scenegraph instancing inside a prototype (an instanceable asset
             # reference): its prototype's meshes, read through the instance proxies
@@ -1434,6 +1434,9 @@ class _Reader:
                     continue
                 mats = in_root(prim) @ inst_world
                 jobs.append(_MeshJob(prim, prim, [(M, path) for M in mats], None, props, prototype=ppath))
+            if len(jobs) == n_jobs:
+                self.warn(ppath, f"PointInstancer prototype has no render mesh (not defined, invisible, or no "
+                                 f"Mesh of purpose default/render); its {len(sel)} instance(s) draw nothing")
         return jobs
 
     def read_meshes(self, jobs):
