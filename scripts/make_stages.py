@@ -33,6 +33,7 @@ FILES = (
     "level/assets/barrel.usda",
     "level/assets/lamp.usda",
     "level/assets/furniture.usda",
+    "scatter.usda",
 )
 
 WHITE = (0.725, 0.71, 0.68)
@@ -425,6 +426,45 @@ def make_level(path):
     stage.GetRootLayer().Save()
 
 
+def make_scatter(path):
+    """A 12 x 12 m yard under sun and sky with a pillar and a PointInstancer scattering rocks and
+    crates (an instanceable reference to the level's crate asset), lit by a global probe volume."""
+    import numpy as np
+
+    stage, world = _new_stage(path)
+    ground = shapes.add_preview_material(stage, "/World/Looks/Ground", (0.45, 0.42, 0.38))
+    stone = shapes.add_preview_material(stage, "/World/Looks/Stone", (0.5, 0.5, 0.52))
+    rock = shapes.add_preview_material(stage, "/World/Looks/Rock", (0.35, 0.3, 0.27))
+    shapes.add_quad(stage, "/World/Ground", [(-6, 0, -6), (-6, 0, 6), (6, 0, 6), (6, 0, -6)], material=ground)
+    shapes.add_box_mesh(stage, "/World/Pillar", (-0.4, 0, -0.4), (0.4, 3.0, 0.4), omit=("-y",), material=stone)
+    shapes.add_light(stage, "/World/Sky/Sun", "distant", intensity=5.0, normalize=True, angle=0.53,
+                     rotate_xyz=shapes.aim_rotation((-0.4, -1.0, -0.3)))
+    shapes.add_light(stage, "/World/Sky/Dome", "dome", intensity=0.5, color=(0.6, 0.75, 1.0))
+    pi = UsdGeom.PointInstancer.Define(stage, "/World/Scatter")
+    shapes.add_box_mesh(stage, "/World/Scatter/Protos/Rock", (-0.2, 0, -0.15), (0.2, 0.25, 0.15),
+                        omit=("-y",), material=rock)
+    crate = stage.DefinePrim("/World/Scatter/Protos/Crate")
+    crate.GetReferences().AddReference("./level/assets/crate.usda")
+    crate.SetInstanceable(True)
+    pi.CreatePrototypesRel().SetTargets(["/World/Scatter/Protos/Rock", "/World/Scatter/Protos/Crate"])
+    rng = np.random.default_rng(7)
+    cells = [(x, z) for x in range(-5, 6, 2) for z in range(-5, 6, 2) if (x, z) not in ((-1, -1), (-1, 1), (1, -1), (1, 1))]
+    pos = [(round(x + float(rng.uniform(-0.6, 0.6)), 4), 0.0, round(z + float(rng.uniform(-0.6, 0.6)), 4))
+           for x, z in cells]
+    yaw = rng.uniform(0, 2 * np.pi, len(pos))
+    from pxr import Gf
+
+    pi.CreatePositionsAttr([Gf.Vec3f(*p) for p in pos])
+    pi.CreateOrientationsAttr([Gf.Quath(float(np.cos(a / 2)), 0.0, float(np.sin(a / 2)), 0.0) for a in yaw])
+    sc = [round(float(v), 3) for v in rng.uniform(0.7, 1.3, len(pos))]
+    pi.CreateScalesAttr([Gf.Vec3f(v, v, v) for v in sc])
+    pi.CreateProtoIndicesAttr([int(i % 4 == 0) for i in range(len(pos))])      # every 4th a crate
+    ub.define_probe_volume(stage, "/World/Probes/Global", "global", bounds_min=(-6, 0.05, -6),
+                           bounds_max=(6, 3.5, 6), min_spacing=0.5, max_spacing=3.0)
+    ub.define_bake_settings(stage, "/UberBakeSettings", quality="draft", image_dir="lightmaps")
+    stage.GetRootLayer().Save()
+
+
 def write_all(out_dir: str) -> list[str]:
     """Write every sample stage under ``out_dir``; returns the relative paths written."""
     j = os.path.join
@@ -437,6 +477,7 @@ def write_all(out_dir: str) -> list[str]:
     make_cornell(j(out_dir, "cornell_box.usda"))
     make_two_rooms(j(out_dir, "two_rooms.usda"))
     make_furnace(j(out_dir, "furnace.usda"))
+    make_scatter(j(out_dir, "scatter.usda"))
     return list(FILES)
 
 

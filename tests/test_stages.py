@@ -14,7 +14,7 @@ from uberbake.usd_io import schema
 
 from conftest import REPO, STAGES
 
-STAGE_FILES = ["cornell_box.usda", "two_rooms.usda", "furnace.usda", "level/level.usda"]
+STAGE_FILES = ["cornell_box.usda", "two_rooms.usda", "furnace.usda", "level/level.usda", "scatter.usda"]
 
 
 def _open(rel, load=Usd.Stage.LoadAll):
@@ -115,6 +115,35 @@ def test_cornell_box():
     L = rect.GetIntensityAttr().Get() * np.array(rect.GetColorAttr().Get())
     assert L == pytest.approx((17, 12, 4), rel=1e-6)
     assert light.GetAttribute(schema.LIGHT_DIRECT).Get() == "baked"
+
+
+def test_scatter_reads_its_point_instances():
+    """scatter.usda: the PointInstancer's 32 instances (24 rocks, 8 crates through an instanceable
+    reference) are read as two meshes with a placement each, lit by the global grid."""
+    from uberbake.usd_io.read import read_stage
+
+    stage = _open("scatter.usda")
+    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Scatter"))
+    ind = np.array(pi.GetProtoIndicesAttr().Get())
+    assert len(ind) == 32 and (ind == 1).sum() == 8
+    scene = read_stage(str(STAGES / "scatter.usda"))
+    by_path = {m.path: m for m in scene.meshes}
+    assert sorted(by_path) == ["/World/Ground", "/World/Pillar", "/World/Scatter/Protos/Crate/Geom",
+                               "/World/Scatter/Protos/Rock"]
+    rock, crate = by_path["/World/Scatter/Protos/Rock"], by_path["/World/Scatter/Protos/Crate/Geom"]
+    assert (len(rock.instances), len(crate.instances)) == (24, 8)
+    assert rock.receive == crate.receive == "globalGrid"
+    assert by_path["/World/Ground"].receive == by_path["/World/Pillar"].receive == "lightmap"
+    assert scene.n_triangles == 2 + 10 + 24 * 10 + 8 * crate.n_triangles
+    # every instance stands on the ground, inside the yard, and none on the pillar's cell
+    for m in (rock, crate):
+        v = scene.tri_vertices[scene.tri_mesh == list(by_path).index(m.path)].reshape(-1, 3)
+        assert v[:, 1].min() == pytest.approx(0.0, abs=1e-6) and np.abs(v[:, [0, 2]]).max() < 6.0
+    pos = np.array(pi.GetPositionsAttr().Get())
+    assert np.abs(pos[:, [0, 2]]).max(axis=1).min() > 0.4
+    assert [v.kind for v in scene.probe_volumes] == ["global"]
+    assert sorted(d.prim for d in scene.diagnostics) == ["/World/Scatter/Protos/Crate/Geom",
+                                                         "/World/Scatter/Protos/Rock"]
 
 
 def test_two_rooms():
