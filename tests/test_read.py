@@ -251,6 +251,15 @@ def test_instanceable_mesh_prims_are_read(new_stage, tmp_path):
     assert scene.n_triangles == 2 * (3 + 2)
     q1 = [i for i, m in enumerate(scene.meshes) if m.path == "/World/Q1"][0]
     np.testing.assert_allclose(scene.tri_vertices[scene.tri_mesh == q1].reshape(-1, 3).min(0), [2, 0, 0])
+    assert not any("GeomSubset" in d.message for d in scene.diagnostics)
+    # a GeomSubset under the referenced mesh ends up in the prototype: named in a warning
+    a = Usd.Stage.Open(str(tmp_path / "quad.usda"))
+    UsdGeom.Subset.Define(a, "/Quad/Half").CreateIndicesAttr([0])
+    a.Save()
+    scene = read_stage(s)
+    warned = sorted(d.prim for d in scene.diagnostics if "GeomSubset(s) of an instanceable Mesh" in d.message)
+    assert warned[:3] == ["/World/Q0", "/World/Q1", "/World/Q2"]
+    assert len(warned) == 4 and warned[3].startswith("/__Prototype_") and warned[3].endswith("/Tile")
 
 
 def _point_instancer_stage(s, tmp_path):

@@ -617,6 +617,11 @@ class _Reader:
                 it.PruneChildren()
                 if type_name == "Mesh":        # an instanceable Mesh: its prototype holds only its
                     meshes.append((prim, purpose, props))   # descendants, its own geometry is its own
+                    subsets = [c for c in prim.GetPrototype().GetChildren() if c.GetTypeName() == "GeomSubset"]
+                    if subsets:
+                        self.warn(str(prim.GetPath()), f"{len(subsets)} GeomSubset(s) of an instanceable Mesh live "
+                                                       f"in its prototype and are not read (its own material "
+                                                       f"binding is used for every face)")
                 continue
             if type_name == "Mesh":                # (a Mesh is never a light here, as below)
                 meshes.append((prim, purpose, props))
